@@ -1,0 +1,149 @@
+"""The observation contract shared by every DRP environment.
+
+A :class:`DRPEnv` composes a simulator backend (which renders frames and foreground masks) with
+the atomic-action extractor (which turns consecutive frames into flow patches at tracked
+keypoints). Observations follow DESIGN.md:
+
+=================  =========================  ===============================================
+key                dtype, shape               meaning
+=================  =========================  ===============================================
+``pixels``         uint8 [H, W, 3]            the frame o_t
+``atomic_flow``    float32 [K, P, P, 2]       flow o_{t-1} -> o_t around each point, in pixels
+``atomic_coords``  float32 [K, 2]             (x, y) of each point in o_{t-1}, in [0, 1]
+``atomic_mask``    float32 [K]                1 where the point is valid, else 0
+=================  =========================  ===============================================
+
+At reset there is no previous frame: flow and mask are zero.
+
+Actions: a wrong shape or a non-finite value raises ``ValueError``; values outside the bounds
+are clipped to them (as Meta-World does).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from drp_envs.atomic import AtomicActionExtractor, AtomicConfig
+
+
+class SimBackend(Protocol):
+    """What a simulator must provide to become a DRP environment."""
+
+    action_space: spaces.Box
+    render_fps: float
+
+    def reset(self, seed: int) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+        """Start an episode fully determined by ``seed``: (frame, foreground, info)."""
+
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Advance one agent step: (frame, foreground, reward, terminated, truncated, info)."""
+
+    def close(self) -> None: ...
+
+
+def observation_space(num_points: int, patch_size: int, image_size: int) -> spaces.Dict:
+    """The Dict space of DESIGN.md's observation contract."""
+    k, p, s = num_points, patch_size, image_size
+    return spaces.Dict(
+        {
+            "pixels": spaces.Box(0, 255, (s, s, 3), np.uint8),
+            "atomic_flow": spaces.Box(-float(s), float(s), (k, p, p, 2), np.float32),
+            "atomic_coords": spaces.Box(0.0, 1.0, (k, 2), np.float32),
+            "atomic_mask": spaces.Box(0.0, 1.0, (k,), np.float32),
+        }
+    )
+
+
+class DRPEnv(gym.Env):
+    """Pixels plus atomic-action tokens over a :class:`SimBackend`.
+
+    Args:
+        backend: the simulator, already built at ``image_size``.
+        num_points: K, tokens per frame.
+        patch_size: P, side of each flow patch.
+        image_size: side of the square frames.
+        render_mode: ``None`` or ``"rgb_array"`` (returns the current frame).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(
+        self,
+        backend: SimBackend,
+        num_points: int = 16,
+        patch_size: int = 16,
+        image_size: int = 64,
+        render_mode: str | None = None,
+    ) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.backend = backend
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": backend.render_fps}
+        self.atomic_config = AtomicConfig(
+            num_points=num_points, patch_size=patch_size, image_size=image_size
+        )
+        self.extractor = AtomicActionExtractor(self.atomic_config)
+        self.action_space = backend.action_space
+        self.observation_space = observation_space(num_points, patch_size, image_size)
+        self._frame: np.ndarray | None = None
+        self._foreground: np.ndarray | None = None
+
+    def _observation(self, tokens: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {"pixels": self._frame, **tokens}
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        super().reset(seed=seed)
+        # One integer drawn from the env's generator fixes the episode: look, initial state,
+        # goal and keypoint sampling. reset(seed=s) therefore reproduces it exactly, and
+        # reset() without a seed continues a reproducible sequence.
+        episode_seed = int(self.np_random.integers(2**31 - 1))
+        frame, foreground, info = self.backend.reset(episode_seed)
+        self._frame, self._foreground = frame, foreground
+        tokens = self.extractor.reset(frame, foreground=foreground, seed=episode_seed)
+        return self._observation(tokens), {**info, "episode_seed": episode_seed}
+
+    def check_action(self, action: Any) -> np.ndarray:
+        """Validate ``action`` against the action space and clip it to the bounds."""
+        space = self.action_space
+        try:
+            arr = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"action must be numeric, expected {space}") from err
+        if arr.shape != space.shape:
+            raise ValueError(f"action has shape {arr.shape}, expected {space}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"action contains NaN or inf: {arr}; expected {space}")
+        return np.clip(arr, space.low, space.high).astype(space.dtype)
+
+    def step(
+        self, action: Any
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        if self._frame is None:
+            raise RuntimeError("call reset() before step()")
+        clipped = self.check_action(action)
+        frame, foreground, reward, terminated, truncated, info = self.backend.step(clipped)
+        self._frame, self._foreground = frame, foreground
+        tokens = self.extractor.step(frame, foreground=foreground)
+        return self._observation(tokens), float(reward), bool(terminated), bool(truncated), info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode == "rgb_array":
+            return None if self._frame is None else self._frame.copy()
+        return None
+
+    @property
+    def foreground(self) -> np.ndarray | None:
+        """The current frame's foreground mask (bool [H, W]) from the renderer's segmentation."""
+        return self._foreground
+
+    def close(self) -> None:
+        self.backend.close()
