@@ -1,0 +1,224 @@
+"""Model configuration: dataclasses for the DAE, the RSSM, the image encoder/decoder, and presets.
+
+Every model hyperparameter of Table 5 (supplementary) and of the IPV setup DRP follows
+(paper/notes.md) is a named field whose default is the paper's value. Two presets:
+
+- ``"paper"``: the defaults (K=16, P=16, L=6, rho=0.5; RSSM deter/hidden 1024, 32 x 32 discrete
+  latents; Dreamer conv widths 48-96-192-384).
+- ``"small"``: sized to train on two CPU cores in minutes. DAE dim 64, depth 2, 4 heads (MAE
+  decoder dim 32, depth 1, 2 heads); RSSM deter 200, hidden 200, 16 x 16 discrete latents
+  (DreamerV1/V2 small-world-model sizes); conv depth 16 (widths 16-32-64-128). K, P, rho and the
+  image size stay at the paper values so that the same atomic-action data feeds both presets.
+
+The pre-training optimisation settings of Table 5 live in :class:`PretrainConfig`, kept apart from
+:class:`ModelConfig` so that a weights file's config describes the network only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+ActionSource = Literal["mat", "none"]
+ACTION_SOURCES: tuple[str, ...] = ("mat", "none")
+
+
+@dataclass
+class DAEConfig:
+    """Dual-Attention Encoder and its MAE decoder (Section 9, Eq. 5, 13-19; Table 5)."""
+
+    num_points: int = 16  # K, number of tracked keypoints / atomic actions per frame (Table 5)
+    patch_size: int = 16  # P, local optical-flow patch size (Table 5)
+    dim: int = 256  # d, token width
+    depth: int = 6  # L, number of Dual-Attention Blocks (Table 5)
+    heads: int = 8
+    mlp_ratio: float = 4.0
+    max_steps: int = 64  # length of the learned temporal embedding (>= clip length T=25)
+    mask_ratio: float = 0.5  # rho, MAE mask ratio over the valid tokens of a frame (Table 5)
+    decoder_dim: int = 128
+    decoder_depth: int = 2
+    decoder_heads: int = 4
+    # Flow arrives in pixels (o_{t-1} -> o_t at 64 x 64, typically a few pixels); tokens and MAE
+    # targets use flow / flow_scale. 1.0 keeps pixel units; set it from data statistics if wanted.
+    flow_scale: float = 1.0
+    coord_frequencies: int = 8  # Fourier frequencies of the (x, y) coordinate embedding
+    use_coord_emb: bool = True  # ablation "w/o Coord. Emb." (Section 11.1)
+    use_temp_emb: bool = True  # ablation "w/o Temp. Emb." (Section 11.1)
+    use_intra: bool = True  # ablation "w/o Intra-Atten"
+    use_inter: bool = True  # ablation "w/o Inter-Atten"
+    # Ablation "Global Flow": one token per frame holding the whole flow field resized to P x P
+    # (made by the extractor). It implies num_points = 1, which __post_init__ sets.
+    global_flow: bool = False
+
+    def __post_init__(self) -> None:
+        if self.global_flow:
+            self.num_points = 1
+        for name in ("num_points", "patch_size", "dim", "depth", "heads", "max_steps",
+                     "decoder_dim", "decoder_depth", "decoder_heads", "coord_frequencies"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"DAEConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.dim % self.heads:
+            raise ValueError(
+                f"DAEConfig.dim ({self.dim}) must be divisible by heads ({self.heads})"
+            )
+        if self.decoder_dim % self.decoder_heads:
+            raise ValueError(
+                f"DAEConfig.decoder_dim ({self.decoder_dim}) must be divisible by decoder_heads "
+                f"({self.decoder_heads})"
+            )
+        if not 0.0 < self.mask_ratio < 1.0:
+            raise ValueError(f"DAEConfig.mask_ratio must be in (0, 1), got {self.mask_ratio}")
+        if self.flow_scale <= 0:
+            raise ValueError(f"DAEConfig.flow_scale must be > 0, got {self.flow_scale}")
+
+    @property
+    def patch_numel(self) -> int:
+        """Number of floats in one flattened atomic-action patch (P * P * 2)."""
+        return self.patch_size * self.patch_size * 2
+
+
+@dataclass
+class RSSMConfig:
+    """DreamerV2-style RSSM with discrete latents (IPV sizes, paper/notes.md)."""
+
+    deter: int = 1024  # GRU state size
+    hidden: int = 1024  # width of the MLP layers around the GRU
+    stoch: int = 32  # number of categorical latent variables
+    classes: int = 32  # classes per categorical variable
+    kl_balance: float = 0.8  # DreamerV2 KL balancing alpha (weight of the prior-side term)
+    free_nats: float = 0.0  # 0 for pre-training and Meta-World, 1.0 for DMCR
+    unimix: float = 0.0  # uniform mixture in the categorical probabilities (0 = DreamerV2)
+    layer_norm: bool = True  # LayerNorm GRU and LayerNorm in the MLP layers
+
+    def __post_init__(self) -> None:
+        for name in ("deter", "hidden", "stoch", "classes"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"RSSMConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.kl_balance <= 1.0:
+            raise ValueError(f"RSSMConfig.kl_balance must be in [0, 1], got {self.kl_balance}")
+        if not 0.0 <= self.unimix < 1.0:
+            raise ValueError(f"RSSMConfig.unimix must be in [0, 1), got {self.unimix}")
+        if self.free_nats < 0:
+            raise ValueError(f"RSSMConfig.free_nats must be >= 0, got {self.free_nats}")
+
+    @property
+    def stoch_dim(self) -> int:
+        """Size of the flattened one-hot stochastic state (stoch * classes)."""
+        return self.stoch * self.classes
+
+
+@dataclass
+class ImageConfig:
+    """Conv image encoder/decoder (DreamerV2 stack; Table 5 image size 64 x 64 x 3)."""
+
+    image_size: int = 64
+    channels: int = 3
+    cnn_depth: int = 48  # conv widths cnn_depth * (1, 2, 4, 8)
+
+    def __post_init__(self) -> None:
+        if self.image_size != 64:
+            raise ValueError(
+                f"ImageConfig.image_size must be 64 (the DreamerV2 conv stack), got "
+                f"{self.image_size}"
+            )
+        if self.channels < 1 or self.cnn_depth < 1:
+            raise ValueError(
+                f"ImageConfig.channels and cnn_depth must be >= 1, got {self.channels}, "
+                f"{self.cnn_depth}"
+            )
+
+
+@dataclass
+class ModelConfig:
+    """The whole pre-trained bundle: DAE + MAE decoder, latent dynamics model, image enc/dec."""
+
+    dae: DAEConfig = field(default_factory=DAEConfig)
+    rssm: RSSMConfig = field(default_factory=RSSMConfig)
+    image: ImageConfig = field(default_factory=ImageConfig)
+    # "mat": the RSSM's action is a^agg from [MAT] (DRP, Eq. 6); "none": action-free (IPV baseline).
+    action_source: str = "mat"
+    kl_weight: float = 1.0  # beta_z (Table 5)
+    mae_weight: float = 1.0  # weight of L_MAE in joint pre-training (L = w * L_MAE + L_dyn)
+    # False: L_dyn gradients flow into the DAE through a^agg in joint training (default).
+    # True: a^agg is detached before the RSSM, so only L_MAE trains the DAE.
+    detach_agg: bool = False
+
+    def __post_init__(self) -> None:
+        if self.action_source not in ACTION_SOURCES:
+            raise ValueError(
+                f"ModelConfig.action_source must be one of {ACTION_SOURCES}, got "
+                f"{self.action_source!r}"
+            )
+        if self.kl_weight < 0 or self.mae_weight < 0:
+            raise ValueError("ModelConfig.kl_weight and mae_weight must be >= 0")
+
+    @property
+    def action_dim(self) -> int:
+        """Width of the RSSM action input: the DAE width for "mat", 0 for action-free."""
+        return self.dae.dim if self.action_source == "mat" else 0
+
+
+@dataclass
+class PretrainConfig:
+    """Pre-training optimisation settings of Table 5 and the IPV setup (not part of the model)."""
+
+    segment_length: int = 25  # video segment length T (Table 5)
+    batch_size: int = 16  # Table 5
+    learning_rate: float = 3e-4  # Adam (Table 5)
+    adam_eps: float = 1e-5  # IPV / DreamerV2
+    grad_clip: float = 100.0  # IPV / DreamerV2
+    iterations: int = 600_000  # Table 5
+
+
+def _small() -> ModelConfig:
+    return ModelConfig(
+        dae=DAEConfig(dim=64, depth=2, heads=4, decoder_dim=32, decoder_depth=1, decoder_heads=2),
+        rssm=RSSMConfig(deter=200, hidden=200, stoch=16, classes=16),
+        image=ImageConfig(cnn_depth=16),
+    )
+
+
+_PRESETS = {"paper": ModelConfig, "small": _small}
+
+
+def preset_names() -> tuple[str, ...]:
+    """Names accepted by :func:`get_preset`."""
+    return tuple(_PRESETS)
+
+
+def get_preset(name: str) -> ModelConfig:
+    """Return a fresh :class:`ModelConfig` for a named preset ("paper" or "small")."""
+    if name not in _PRESETS:
+        raise ValueError(f"unknown preset {name!r}; known presets: {', '.join(_PRESETS)}")
+    return _PRESETS[name]()
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """Nested plain-dict (JSON-serialisable) form of a config dataclass."""
+    if not dataclasses.is_dataclass(cfg) or isinstance(cfg, type):
+        raise ValueError(f"expected a config dataclass instance, got {type(cfg).__name__}")
+    return dataclasses.asdict(cfg)
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected a dict, got {type(data).__name__}")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {unknown}; expected a subset of {sorted(known)}")
+    return cls(**data)
+
+
+def config_from_dict(d: dict[str, Any]) -> ModelConfig:
+    """Inverse of :func:`config_to_dict` for :class:`ModelConfig`; missing keys take defaults."""
+    if not isinstance(d, dict):
+        raise ValueError(f"config_from_dict expects a dict, got {type(d).__name__}")
+    d = dict(d)
+    parts = {
+        "dae": _build(DAEConfig, d.pop("dae", {}), "ModelConfig.dae"),
+        "rssm": _build(RSSMConfig, d.pop("rssm", {}), "ModelConfig.rssm"),
+        "image": _build(ImageConfig, d.pop("image", {}), "ModelConfig.image"),
+    }
+    return _build(ModelConfig, {**d, **parts}, "ModelConfig")

@@ -1,0 +1,137 @@
+"""Image encoder/decoder (DreamerV2 conv stack), pixel pre-processing, image likelihood, MLP."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from drp_models.config import ImageConfig
+
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def preprocess(pixels: Tensor) -> Tensor:
+    """Table 5 "Image preprocess": linearly rescale uint8 [0, 255] to float [-0.5, 0.5]."""
+    if pixels.dtype != torch.uint8:
+        raise ValueError(f"preprocess expects uint8 pixels, got {pixels.dtype}")
+    return pixels.float() / 255.0 - 0.5
+
+
+def postprocess(image: Tensor) -> Tensor:
+    """Inverse of :func:`preprocess` for display: float [-0.5, 0.5] -> uint8 [0, 255] (clipped)."""
+    return ((image.detach().float() + 0.5).clamp(0.0, 1.0) * 255.0).round().to(torch.uint8)
+
+
+def _as_float_image(pixels: Tensor) -> Tensor:
+    return preprocess(pixels) if pixels.dtype == torch.uint8 else pixels.float()
+
+
+def image_nll(mean: Tensor, target: Tensor) -> Tensor:
+    """-ln p(o | z) under a unit-variance Gaussian: summed over pixels, mean over leading dims.
+
+    ``mean`` is [..., H, W, C] in the [-0.5, 0.5] scale; ``target`` is the same shape, uint8
+    (pre-processed here) or float already in that scale.
+    """
+    target = _as_float_image(target)
+    if mean.shape != target.shape:
+        raise ValueError(f"image_nll: mean {tuple(mean.shape)} != target {tuple(target.shape)}")
+    if mean.dim() < 3:
+        raise ValueError(f"image_nll expects [..., H, W, C], got {tuple(mean.shape)}")
+    nll = 0.5 * (mean.float() - target) ** 2 + _HALF_LOG_2PI
+    return nll.sum(dim=(-3, -2, -1)).mean()
+
+
+class MLP(nn.Module):
+    """MLP: ``layers`` x (Linear, LayerNorm if ``norm``, act) of width ``hidden``, then Linear."""
+
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        hidden: int,
+        layers: int,
+        act: type[nn.Module] = nn.ELU,
+        norm: bool = True,
+    ) -> None:
+        super().__init__()
+        mods: list[nn.Module] = []
+        width = in_dim
+        for _ in range(layers):
+            mods.append(nn.Linear(width, hidden, bias=not norm))
+            if norm:
+                mods.append(nn.LayerNorm(hidden))
+            mods.append(act())
+            width = hidden
+        mods.append(nn.Linear(width, out_dim))
+        self.net = nn.Sequential(*mods)
+        self.in_dim, self.out_dim = in_dim, out_dim
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Apply the MLP to the last axis."""
+        return self.net(x)
+
+
+class ConvEncoder(nn.Module):
+    """DreamerV2 image encoder: four 4x4 stride-2 convs, widths depth * (1, 2, 4, 8), ELU.
+
+    64 x 64 input gives a 2 x 2 x 8*depth map, flattened to ``embed_dim = 32 * depth``.
+    """
+
+    def __init__(self, cfg: ImageConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.cnn_depth
+        widths = [cfg.channels, d, 2 * d, 4 * d, 8 * d]
+        mods: list[nn.Module] = []
+        for cin, cout in zip(widths[:-1], widths[1:], strict=True):
+            mods += [nn.Conv2d(cin, cout, kernel_size=4, stride=2), nn.ELU()]
+        self.net = nn.Sequential(*mods)
+        self.embed_dim = 8 * d * 2 * 2
+
+    def forward(self, pixels: Tensor) -> Tensor:
+        """``pixels`` [..., H, W, C] uint8 (pre-processed here) or float in [-0.5, 0.5]."""
+        s, c = self.cfg.image_size, self.cfg.channels
+        if pixels.dim() < 3 or tuple(pixels.shape[-3:]) != (s, s, c):
+            raise ValueError(f"ConvEncoder expects [..., {s}, {s}, {c}], got {tuple(pixels.shape)}")
+        lead = pixels.shape[:-3]
+        x = _as_float_image(pixels).reshape(-1, s, s, c).permute(0, 3, 1, 2)
+        x = x.contiguous(memory_format=torch.channels_last)
+        return self.net(x).reshape(*lead, self.embed_dim)
+
+
+class ConvDecoder(nn.Module):
+    """DreamerV2 image decoder: Linear to 32*depth, then 5-5-6-6 transposed convs to 64 x 64.
+
+    Returns the mean image [..., H, W, C] in the [-0.5, 0.5] scale (no output squashing).
+    """
+
+    def __init__(self, feature_dim: int, cfg: ImageConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.cnn_depth
+        self.feature_dim = feature_dim
+        self.linear = nn.Linear(feature_dim, 32 * d)
+        self.net = nn.Sequential(
+            nn.ConvTranspose2d(32 * d, 4 * d, kernel_size=5, stride=2),
+            nn.ELU(),
+            nn.ConvTranspose2d(4 * d, 2 * d, kernel_size=5, stride=2),
+            nn.ELU(),
+            nn.ConvTranspose2d(2 * d, d, kernel_size=6, stride=2),
+            nn.ELU(),
+            nn.ConvTranspose2d(d, cfg.channels, kernel_size=6, stride=2),
+        )
+
+    def forward(self, feat: Tensor) -> Tensor:
+        """``feat`` [..., feature_dim] -> mean image [..., H, W, C]."""
+        if feat.shape[-1] != self.feature_dim:
+            raise ValueError(
+                f"ConvDecoder expects [..., {self.feature_dim}], got {tuple(feat.shape)}"
+            )
+        lead = feat.shape[:-1]
+        x = self.linear(feat.reshape(-1, self.feature_dim))
+        x = x.reshape(-1, 32 * self.cfg.cnn_depth, 1, 1)
+        x = self.net(x).permute(0, 2, 3, 1)
+        s, c = self.cfg.image_size, self.cfg.channels
+        return x.reshape(*lead, s, s, c)

@@ -1,0 +1,292 @@
+"""Recurrent State-Space Model with discrete latents (DreamerV2), the core of Eq. 6 and Eq. 9.
+
+z_t = (h_t, s_t): h_t the deterministic GRU state, s_t ``stoch`` one-hot categorical variables of
+``classes`` classes each, sampled with straight-through gradients.
+
+- prior      p(s_t | h_t),          h_t = GRU(h_{t-1}, [s_{t-1}, a_{t-1}])
+- posterior  q(s_t | h_t, e_t),     e_t the image embedding of o_t
+
+``action_dim`` may be 0 (action-free model, the IPV baseline); then actions may be passed as
+``None``. ``is_first[t]`` resets the previous state to :meth:`RSSM.initial` and zeroes a_{t-1}.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from drp_models.config import RSSMConfig
+
+
+@dataclass
+class RSSMState:
+    """deter [..., D]; stoch [..., S*C] (flattened one-hot sample); logits [..., S, C]."""
+
+    deter: Tensor
+    stoch: Tensor
+    logits: Tensor
+
+    def index(self, idx: int | slice | tuple) -> RSSMState:
+        """Index the leading axes of every field, e.g. ``state.index((slice(None), t))``."""
+        return RSSMState(self.deter[idx], self.stoch[idx], self.logits[idx])
+
+    def detach(self) -> RSSMState:
+        """The same state cut from the graph."""
+        return RSSMState(self.deter.detach(), self.stoch.detach(), self.logits.detach())
+
+    def to(self, device: torch.device | str) -> RSSMState:
+        """The same state on ``device``."""
+        return RSSMState(self.deter.to(device), self.stoch.to(device), self.logits.to(device))
+
+    def reshape_lead(self, *shape: int) -> RSSMState:
+        """Reshape the leading (non-feature) axes, e.g. [B, T] -> [B*T]."""
+        s, c = self.logits.shape[-2:]
+        return RSSMState(
+            self.deter.reshape(*shape, self.deter.shape[-1]),
+            self.stoch.reshape(*shape, self.stoch.shape[-1]),
+            self.logits.reshape(*shape, s, c),
+        )
+
+    @staticmethod
+    def stack(states: Sequence[RSSMState], dim: int = 1) -> RSSMState:
+        """Stack states along a new leading axis ``dim`` (default: time, giving [B, T, ...])."""
+        if not states:
+            raise ValueError("RSSMState.stack needs at least one state")
+        return RSSMState(
+            torch.stack([s.deter for s in states], dim),
+            torch.stack([s.stoch for s in states], dim),
+            torch.stack([s.logits for s in states], dim),
+        )
+
+    @staticmethod
+    def where(cond: Tensor, a: RSSMState, b: RSSMState) -> RSSMState:
+        """Per-sample choice: ``a`` where ``cond`` [...] is true, else ``b``."""
+        c = cond.bool()
+        return RSSMState(
+            torch.where(c[..., None], a.deter, b.deter),
+            torch.where(c[..., None], a.stoch, b.stoch),
+            torch.where(c[..., None, None], a.logits, b.logits),
+        )
+
+
+class LayerNormGRUCell(nn.Module):
+    """DreamerV2 GRU cell: one Linear over [input, state], LayerNorm, update gate biased by -1."""
+
+    def __init__(self, in_dim: int, size: int, norm: bool = True) -> None:
+        super().__init__()
+        self.size = size
+        self.linear = nn.Linear(in_dim + size, 3 * size, bias=not norm)
+        self.norm = nn.LayerNorm(3 * size) if norm else nn.Identity()
+
+    def forward(self, x: Tensor, state: Tensor) -> Tensor:
+        """One GRU step: returns the new state."""
+        parts = self.norm(self.linear(torch.cat([x, state], -1)))
+        reset, cand, update = parts.split(self.size, -1)
+        reset = torch.sigmoid(reset)
+        cand = torch.tanh(reset * cand)
+        update = torch.sigmoid(update - 1.0)
+        return update * cand + (1.0 - update) * state
+
+
+def _dense(in_dim: int, out_dim: int, norm: bool) -> nn.Sequential:
+    layers: list[nn.Module] = [nn.Linear(in_dim, out_dim, bias=not norm)]
+    if norm:
+        layers.append(nn.LayerNorm(out_dim))
+    layers.append(nn.ELU())
+    return nn.Sequential(*layers)
+
+
+def categorical_kl(logits_p: Tensor, logits_q: Tensor) -> Tensor:
+    """KL[p || q] of factorised categoricals [..., S, C], summed over the S variables."""
+    logp = logits_p.log_softmax(-1)
+    logq = logits_q.log_softmax(-1)
+    return (logp.exp() * (logp - logq)).sum((-2, -1))
+
+
+class RSSM(nn.Module):
+    """DreamerV2 RSSM with LayerNorm GRU, discrete latents and KL balancing."""
+
+    def __init__(self, cfg: RSSMConfig, embed_dim: int, action_dim: int) -> None:
+        super().__init__()
+        if embed_dim < 1 or action_dim < 0:
+            raise ValueError(
+                f"RSSM needs embed_dim >= 1 and action_dim >= 0, got {embed_dim}, {action_dim}"
+            )
+        self.cfg = cfg
+        self.embed_dim, self.action_dim = embed_dim, action_dim
+        norm = cfg.layer_norm
+        self.img_in = _dense(cfg.stoch_dim + action_dim, cfg.hidden, norm)
+        self.gru = LayerNormGRUCell(cfg.hidden, cfg.deter, norm)
+        self.img_out = nn.Sequential(_dense(cfg.deter, cfg.hidden, norm),
+                                     nn.Linear(cfg.hidden, cfg.stoch_dim))
+        self.obs_out = nn.Sequential(_dense(cfg.deter + embed_dim, cfg.hidden, norm),
+                                     nn.Linear(cfg.hidden, cfg.stoch_dim))
+
+    @property
+    def feature_dim(self) -> int:
+        """Width of :meth:`feature`: deter + stoch * classes."""
+        return self.cfg.deter + self.cfg.stoch_dim
+
+    def _param(self) -> Tensor:
+        return self.gru.linear.weight
+
+    def initial(self, batch_size: int) -> RSSMState:
+        """All-zero state (DreamerV2 "zeros" initial state) on the model's device."""
+        p = self._param()
+        c = self.cfg
+        return RSSMState(
+            torch.zeros(batch_size, c.deter, device=p.device, dtype=p.dtype),
+            torch.zeros(batch_size, c.stoch_dim, device=p.device, dtype=p.dtype),
+            torch.zeros(batch_size, c.stoch, c.classes, device=p.device, dtype=p.dtype),
+        )
+
+    def feature(self, state: RSSMState) -> Tensor:
+        """Model feature cat(deter, stoch) [..., feature_dim]."""
+        return torch.cat([state.deter, state.stoch], -1)
+
+    def _logits(self, raw: Tensor) -> Tensor:
+        logits = raw.reshape(*raw.shape[:-1], self.cfg.stoch, self.cfg.classes).float()
+        if self.cfg.unimix > 0:
+            probs = logits.softmax(-1)
+            probs = (1.0 - self.cfg.unimix) * probs + self.cfg.unimix / self.cfg.classes
+            logits = probs.log()
+        return logits
+
+    def _sample(self, logits: Tensor) -> Tensor:
+        """Straight-through one-hot sample [..., S*C] from logits [..., S, C]."""
+        probs = logits.softmax(-1)
+        flat = probs.reshape(-1, self.cfg.classes)
+        idx = torch.multinomial(flat.detach(), 1).squeeze(-1)
+        onehot = F.one_hot(idx, self.cfg.classes).to(probs.dtype).reshape(probs.shape)
+        sample = onehot + probs - probs.detach()
+        return sample.reshape(*logits.shape[:-2], self.cfg.stoch_dim)
+
+    def _check_action(self, action: Tensor | None, lead: tuple[int, ...], ref: Tensor) -> Tensor:
+        if action is None:
+            if self.action_dim:
+                raise ValueError(f"RSSM has action_dim={self.action_dim} but got action=None")
+            return ref.new_zeros(*lead, 0)
+        if action.shape[-1] != self.action_dim or tuple(action.shape[:-1]) != lead:
+            raise ValueError(
+                f"RSSM expects action [{', '.join(map(str, lead))}, {self.action_dim}], got "
+                f"{tuple(action.shape)}"
+            )
+        return action.to(ref.dtype)
+
+    def img_step(self, prev: RSSMState, prev_action: Tensor | None) -> RSSMState:
+        """Prior step p(z_t | z_{t-1}, a_{t-1})."""
+        lead = tuple(prev.deter.shape[:-1])
+        act = self._check_action(prev_action, lead, prev.deter)
+        x = self.img_in(torch.cat([prev.stoch, act], -1))
+        deter = self.gru(x, prev.deter)
+        logits = self._logits(self.img_out(deter))
+        return RSSMState(deter, self._sample(logits).to(deter.dtype), logits)
+
+    def obs_step(
+        self,
+        prev: RSSMState,
+        prev_action: Tensor | None,
+        embed: Tensor,
+        is_first: Tensor | None = None,
+    ) -> tuple[RSSMState, RSSMState]:
+        """One filtering step: returns (posterior q(z_t | z_{t-1}, a_{t-1}, o_t), prior)."""
+        lead = tuple(prev.deter.shape[:-1])
+        act = self._check_action(prev_action, lead, prev.deter)
+        if is_first is not None:
+            first = is_first.to(torch.bool).reshape(lead)
+            prev = RSSMState.where(first, _zeros_like(prev), prev)  # initial() is all zeros
+            act = torch.where(first[..., None], torch.zeros_like(act), act)
+        prior = self.img_step(prev, act if self.action_dim else None)
+        if embed.shape[-1] != self.embed_dim:
+            raise ValueError(
+                f"RSSM expects embed [..., {self.embed_dim}], got {tuple(embed.shape)}"
+            )
+        x = self.obs_out(torch.cat([prior.deter, embed.to(prior.deter.dtype)], -1))
+        logits = self._logits(x)
+        post = RSSMState(prior.deter, self._sample(logits).to(prior.deter.dtype), logits)
+        return post, prior
+
+    def observe(
+        self,
+        embed: Tensor,
+        action: Tensor | None,
+        is_first: Tensor,
+        state: RSSMState | None = None,
+    ) -> tuple[RSSMState, RSSMState]:
+        """Filter a sequence. embed [B, T, E]; action [B, T, A] with action[:, t] = a_{t-1}
+        (or None when action_dim == 0); is_first [B, T]. Returns (posterior, prior), [B, T, ...].
+        """
+        if embed.dim() != 3:
+            raise ValueError(f"RSSM.observe expects embed [B, T, E], got {tuple(embed.shape)}")
+        b, t = embed.shape[:2]
+        if tuple(is_first.shape) != (b, t):
+            raise ValueError(
+                f"RSSM.observe expects is_first [{b}, {t}], got {tuple(is_first.shape)}"
+            )
+        if action is not None and (action.dim() != 3 or tuple(action.shape[:2]) != (b, t)):
+            raise ValueError(
+                f"RSSM.observe expects action [{b}, {t}, {self.action_dim}], got "
+                f"{tuple(action.shape)}"
+            )
+        if state is None:
+            state = self.initial(b)
+        posts, priors = [], []
+        for i in range(t):
+            act = None if action is None else action[:, i]
+            post, prior = self.obs_step(state, act, embed[:, i], is_first[:, i])
+            posts.append(post)
+            priors.append(prior)
+            state = post
+        return RSSMState.stack(posts, 1), RSSMState.stack(priors, 1)
+
+    def imagine(self, state: RSSMState, actions: Tensor | None, horizon: int | None = None
+                ) -> RSSMState:
+        """Open-loop prior rollout from ``state`` [B, ...]. actions [B, H, A] (actions[:, i] is
+        the action taken before step i), or None with ``horizon`` for an action-free model.
+        Returns the H prior states [B, H, ...]."""
+        if actions is None:
+            if horizon is None:
+                raise ValueError("RSSM.imagine needs actions or a horizon")
+            steps = [None] * horizon
+        else:
+            steps = [actions[:, i] for i in range(actions.shape[1])]
+        out = []
+        for act in steps:
+            state = self.img_step(state, act)
+            out.append(state)
+        if not out:
+            raise ValueError("RSSM.imagine needs at least one step")
+        return RSSMState.stack(out, 1)
+
+    def kl_loss(
+        self,
+        post: RSSMState,
+        prior: RSSMState,
+        balance: float | None = None,
+        free_nats: float | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """DreamerV2 KL balancing with free nats (averaged): returns (loss, mean KL[post || prior]).
+
+        loss = a * max(mean KL[sg(q) || p], free) + (1 - a) * max(mean KL[q || sg(p)], free),
+        a = ``balance`` (0.8: the prior learns faster than the posterior is regularised).
+        Defaults come from the config.
+        """
+        a = self.cfg.kl_balance if balance is None else balance
+        free = self.cfg.free_nats if free_nats is None else free_nats
+        kl_value = categorical_kl(post.logits, prior.logits).mean()
+        lhs = categorical_kl(post.logits.detach(), prior.logits).mean()
+        rhs = categorical_kl(post.logits, prior.logits.detach()).mean()
+        if free > 0:
+            lhs = lhs.clamp(min=free)
+            rhs = rhs.clamp(min=free)
+        return a * lhs + (1.0 - a) * rhs, kl_value
+
+
+def _zeros_like(state: RSSMState) -> RSSMState:
+    return RSSMState(
+        torch.zeros_like(state.deter), torch.zeros_like(state.stoch), torch.zeros_like(state.logits)
+    )
