@@ -1,0 +1,43 @@
+"""Atomic actions: optical-flow patches cropped around tracked keypoints (numpy + OpenCV only).
+
+The one extractor used by the environments (step by step) and by the video pipeline (whole
+clips)::
+
+    from drp_envs.atomic import AtomicActionExtractor, AtomicConfig, extract_clip
+    ext = AtomicActionExtractor(AtomicConfig(num_points=16, patch_size=16, image_size=64))
+    tokens = ext.reset(frame, foreground=mask_or_None, seed=episode_seed)
+    tokens = ext.step(frame, foreground=mask_or_None)
+    clip = extract_clip(frames, foreground=None, config=ext.config, seed=0)  # leading T axis
+"""
+
+from drp_envs.atomic.config import AtomicConfig
+from drp_envs.atomic.draw import draw_clip, draw_keypoints
+from drp_envs.atomic.extractor import (
+    ATOMIC_KEYS,
+    AtomicActionExtractor,
+    check_foreground,
+    check_frame,
+    empty_tokens,
+    extract_clip,
+)
+from drp_envs.atomic.flow import DISFlow, FlowEstimator
+from drp_envs.atomic.foreground import Foreground, MotionForeground
+from drp_envs.atomic.tracker import LKTracker, PointTracker
+
+__all__ = [
+    "ATOMIC_KEYS",
+    "AtomicActionExtractor",
+    "AtomicConfig",
+    "DISFlow",
+    "FlowEstimator",
+    "Foreground",
+    "LKTracker",
+    "MotionForeground",
+    "PointTracker",
+    "check_foreground",
+    "check_frame",
+    "draw_clip",
+    "draw_keypoints",
+    "empty_tokens",
+    "extract_clip",
+]

@@ -1,0 +1,116 @@
+"""Configuration of the atomic-action extractor (Section 9, Algorithm 1 lines 5-8)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+MODES = ("local", "global")
+
+
+def _check_int(name: str, value: object, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ValueError(f"AtomicConfig.{name} must be an int >= {low}, got {value!r}")
+
+
+def _check_float(name: str, value: object, low: float, strict: bool = False) -> None:
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    ok = ok and (value > low if strict else value >= low)
+    if not ok:
+        relation = ">" if strict else ">="
+        raise ValueError(f"AtomicConfig.{name} must be a number {relation} {low}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class AtomicConfig:
+    """Every parameter of atomic-action extraction, validated on construction.
+
+    Shapes: use :attr:`tokens_per_frame` (not ``num_points``) for the token axis, since the
+    "Global Flow" ablation emits one token per frame.
+
+    Attributes:
+        num_points: K, the number of tracked keypoints (Table 5: 16).
+        patch_size: P, the side of each square flow patch (Table 5: 16).
+        image_size: side of the square RGB frames (Table 5: 64).
+        mode: ``"local"`` (K patches around tracked points, the method) or ``"global"`` (the
+            paper's "Global Flow" ablation: one token per frame whose patch is the whole flow
+            field resized to P x P by area interpolation, values multiplied by
+            ``patch_size / image_size`` so that a displacement is measured in patch pixels,
+            i.e. the patch is the flow of the downscaled video; coords (0.5, 0.5)).
+        motion_window: number of consecutive tracked positions over which a point's motion is
+            measured; a point is judged only once it has been tracked this many frames.
+        min_motion_std: a point whose positions over the last ``motion_window`` frames have a
+            standard deviation (sqrt(var x + var y), pixels) below this is dropped and resampled
+            ("points with low temporal motion variance are filtered out"). 0 disables the test.
+        min_distance: minimum distance in pixels between a newly sampled point and every other
+            point (also ``minDistance`` of ``cv2.goodFeaturesToTrack``).
+        feature_quality: ``qualityLevel`` of ``cv2.goodFeaturesToTrack`` (relative to the best
+            corner's score); weaker foreground pixels are sampled at random when too few
+            features pass.
+        candidate_factor: good features looked for per missing point; the points kept are a
+            seeded random draw among them, so the seed changes the point set.
+        lk_window: side of the pyramidal Lucas-Kanade search window (odd, pixels).
+        lk_levels: pyramid levels of Lucas-Kanade above the base image.
+        fb_max_error: largest forward-backward tracking error (pixels) of a kept point.
+        foreground_min_flow: motion foreground (videos): smallest flow magnitude (pixels,
+            after removing the median flow of the frame) that can count as moving; the
+            adaptive (Otsu) threshold never goes below it.
+        foreground_kernel: side of the square structuring element that cleans the motion
+            foreground (opening removes specks, then closing fills holes); 1 disables it.
+        dis_preset: ``"ultrafast"``, ``"fast"`` or ``"medium"``: the preset of the default
+            ``cv2.DISOpticalFlow`` (medium is the most accurate and, at 64 x 64, the fastest).
+    """
+
+    num_points: int = 16
+    patch_size: int = 16
+    image_size: int = 64
+    mode: Literal["local", "global"] = "local"
+    motion_window: int = 8
+    min_motion_std: float = 0.2
+    min_distance: float = 3.0
+    feature_quality: float = 0.01
+    candidate_factor: int = 3
+    lk_window: int = 9
+    lk_levels: int = 2
+    fb_max_error: float = 1.0
+    foreground_min_flow: float = 0.5
+    foreground_kernel: int = 3
+    dis_preset: Literal["ultrafast", "fast", "medium"] = "medium"
+
+    def __post_init__(self) -> None:
+        _check_int("num_points", self.num_points, 1)
+        _check_int("patch_size", self.patch_size, 1)
+        _check_int("image_size", self.image_size, 8)
+        if self.patch_size > self.image_size:
+            raise ValueError(
+                f"AtomicConfig.patch_size ({self.patch_size}) must not exceed image_size "
+                f"({self.image_size})"
+            )
+        if self.mode not in MODES:
+            raise ValueError(f"AtomicConfig.mode must be one of {MODES}, got {self.mode!r}")
+        _check_int("motion_window", self.motion_window, 2)
+        _check_float("min_motion_std", self.min_motion_std, 0.0)
+        _check_float("min_distance", self.min_distance, 0.0)
+        _check_float("feature_quality", self.feature_quality, 0.0, strict=True)
+        if self.feature_quality > 1.0:
+            raise ValueError(
+                f"AtomicConfig.feature_quality must be in (0, 1], got {self.feature_quality!r}"
+            )
+        _check_int("candidate_factor", self.candidate_factor, 1)
+        _check_int("lk_window", self.lk_window, 3)
+        if self.lk_window % 2 == 0:
+            raise ValueError(f"AtomicConfig.lk_window must be odd, got {self.lk_window}")
+        _check_int("lk_levels", self.lk_levels, 0)
+        _check_float("fb_max_error", self.fb_max_error, 0.0, strict=True)
+        _check_float("foreground_min_flow", self.foreground_min_flow, 0.0)
+        _check_int("foreground_kernel", self.foreground_kernel, 1)
+        if self.dis_preset not in ("ultrafast", "fast", "medium"):
+            raise ValueError(
+                "AtomicConfig.dis_preset must be 'ultrafast', 'fast' or 'medium', "
+                f"got {self.dis_preset!r}"
+            )
+
+    @property
+    def tokens_per_frame(self) -> int:
+        """Length of the token axis: ``num_points`` in local mode, 1 in global mode."""
+        return 1 if self.mode == "global" else self.num_points

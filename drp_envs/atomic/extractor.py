@@ -1,0 +1,229 @@
+"""Atomic actions from frames: flow patches around tracked keypoints (Algorithm 1 lines 5-8).
+
+One extractor serves the live environments (:meth:`AtomicActionExtractor.reset` /
+:meth:`AtomicActionExtractor.step`) and the offline video pipeline (:func:`extract_clip`, the
+same loop over a clip), so a patch from a video and one from an environment are made alike.
+
+The tokens of step t describe the motion o_{t-1} -> o_t (DESIGN.md, "Atomic actions"):
+
+- ``atomic_flow`` float32 [K, P, P, 2]: the flow (dx, dy) in pixels, clipped to
+  [-image_size, image_size], in the P x P window centred on each point's position in o_{t-1}
+  rounded to the nearest pixel (the point is at row/column P // 2 of its patch); outside the
+  frame the window reads zero.
+- ``atomic_coords`` float32 [K, 2]: (x, y) of each point in o_{t-1}, divided by
+  ``image_size - 1`` so that pixel centres 0 .. image_size - 1 map to [0, 1].
+- ``atomic_mask`` float32 [K]: 1 for a valid point, 0 for an empty slot; empty slots have zero
+  flow and coords.
+
+K is ``config.tokens_per_frame``. At reset there is no previous frame: every array is zero.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from drp_envs.atomic.config import AtomicConfig
+from drp_envs.atomic.flow import DISFlow, FlowEstimator
+from drp_envs.atomic.foreground import Foreground, MotionForeground
+from drp_envs.atomic.tracker import LKTracker, PointTracker
+
+ATOMIC_KEYS: tuple[str, ...] = ("atomic_flow", "atomic_coords", "atomic_mask")
+
+
+def empty_tokens(config: AtomicConfig | None = None, num_steps: int | None = None) -> dict:
+    """All-zero tokens (the reset entry); with ``num_steps`` a leading time axis of that length."""
+    cfg = config or AtomicConfig()
+    k, p = cfg.tokens_per_frame, cfg.patch_size
+    lead = () if num_steps is None else (int(num_steps),)
+    return {
+        "atomic_flow": np.zeros((*lead, k, p, p, 2), np.float32),
+        "atomic_coords": np.zeros((*lead, k, 2), np.float32),
+        "atomic_mask": np.zeros((*lead, k), np.float32),
+    }
+
+
+def check_frame(frame: np.ndarray, image_size: int) -> np.ndarray:
+    """Return ``frame`` if it is uint8 [image_size, image_size, 3], else raise ValueError."""
+    if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8:
+        kind = getattr(frame, "dtype", type(frame).__name__)
+        raise ValueError(f"frame must be a uint8 numpy array, got {kind}")
+    if frame.shape != (image_size, image_size, 3):
+        raise ValueError(
+            f"frame must have shape ({image_size}, {image_size}, 3), got {frame.shape}"
+        )
+    return frame
+
+
+def check_foreground(mask: np.ndarray | None, image_size: int) -> np.ndarray | None:
+    """Return ``mask`` as bool [image_size, image_size] (None stays None), else ValueError."""
+    if mask is None:
+        return None
+    if not isinstance(mask, np.ndarray) or mask.dtype not in (np.bool_, np.uint8):
+        kind = getattr(mask, "dtype", type(mask).__name__)
+        raise ValueError(f"foreground must be a bool or uint8 numpy array or None, got {kind}")
+    if mask.shape != (image_size, image_size):
+        raise ValueError(
+            f"foreground must have shape ({image_size}, {image_size}), got {mask.shape}"
+        )
+    return mask if mask.dtype == np.bool_ else mask != 0
+
+
+class AtomicActionExtractor:
+    """Turns a stream of frames into atomic-action tokens, one step at a time.
+
+    Args:
+        config: extraction parameters (defaults: K=16, P=16, 64 x 64).
+        flow: dense flow model (default :class:`DISFlow`).
+        foreground: model for frames given without a mask (default :class:`MotionForeground`).
+        tracker: point tracker (default :class:`LKTracker`); unused in global mode.
+
+    Example::
+
+        ext = AtomicActionExtractor(AtomicConfig())
+        tokens = ext.reset(frame0, foreground=mask0, seed=0)   # all zero
+        tokens = ext.step(frame1, foreground=mask1)            # motion frame0 -> frame1
+    """
+
+    def __init__(
+        self,
+        config: AtomicConfig | None = None,
+        *,
+        flow: FlowEstimator | None = None,
+        foreground: Foreground | None = None,
+        tracker: PointTracker | None = None,
+    ) -> None:
+        self.config = cfg = config or AtomicConfig()
+        if not isinstance(cfg, AtomicConfig):
+            raise ValueError(f"config must be an AtomicConfig, got {type(cfg).__name__}")
+        self.flow = flow or DISFlow(cfg.dis_preset)
+        self.foreground = foreground or MotionForeground(
+            cfg.foreground_min_flow, cfg.foreground_kernel
+        )
+        self.tracker = tracker or LKTracker(cfg)
+        s, p = cfg.image_size, cfg.patch_size
+        self._before = p // 2  # rows/columns of the window before its centre
+        self._padded = np.zeros((s + p - 1, s + p - 1, 2), np.float32)
+        self._offsets = np.arange(p)
+        self._prev_frame: np.ndarray | None = None
+        self._prev_foreground: np.ndarray | None = None
+        self.last_flow: np.ndarray | None = None
+        """float32 [H, W, 2]: the dense flow of the last step (None after reset)."""
+
+    def reset(
+        self, frame: np.ndarray, foreground: np.ndarray | None = None, seed: int | None = None
+    ) -> dict[str, np.ndarray]:
+        """Start a sequence at ``frame``; sampling draws from a Generator seeded by ``seed``.
+
+        Returns the all-zero tokens (no previous frame).
+        """
+        s = self.config.image_size
+        self._prev_frame = check_frame(frame, s).copy()
+        fg = check_foreground(foreground, s)
+        self._prev_foreground = None if fg is None else fg.copy()
+        self.tracker.reset(np.random.default_rng(seed))
+        self.last_flow = None
+        return empty_tokens(self.config)
+
+    def step(
+        self, frame: np.ndarray, foreground: np.ndarray | None = None
+    ) -> dict[str, np.ndarray]:
+        """Tokens of the motion from the previous frame to ``frame``.
+
+        ``foreground`` is the mask of ``frame`` (bool/uint8 [H, W]); it is used at the next step,
+        when ``frame`` is the previous frame. None: computed from the flow by the foreground model.
+        """
+        if self._prev_frame is None:
+            raise RuntimeError("call reset() before step()")
+        cfg = self.config
+        s = cfg.image_size
+        frame = check_frame(frame, s)
+        fg_next = check_foreground(foreground, s)
+        prev = self._prev_frame
+        flow = np.clip(self.flow(prev, frame), -s, s)
+        self.last_flow = flow
+        if cfg.mode == "global":
+            tokens = self._global_tokens(flow)
+        else:
+            fg = self._prev_foreground
+            if fg is None:
+                fg = self.foreground(prev, frame, flow)
+            positions, valid = self.tracker.select(prev, fg)
+            tokens = self._local_tokens(flow, positions, valid)
+            self.tracker.advance(prev, frame)
+        self._prev_frame = frame.copy()
+        self._prev_foreground = None if fg_next is None else fg_next.copy()
+        return tokens
+
+    def _local_tokens(
+        self, flow: np.ndarray, positions: np.ndarray, valid: np.ndarray
+    ) -> dict[str, np.ndarray]:
+        cfg = self.config
+        s = cfg.image_size
+        b = self._before
+        self._padded[b : b + s, b : b + s] = flow
+        centre = np.clip(np.rint(positions).astype(np.intp), 0, s - 1)
+        rows = centre[:, 1, None] + self._offsets  # [K, P] rows of the padded array
+        cols = centre[:, 0, None] + self._offsets
+        patches = self._padded[rows[:, :, None], cols[:, None, :]]  # [K, P, P, 2]
+        keep = valid.astype(np.float32)
+        patches *= keep[:, None, None, None]
+        coords = np.clip(positions / np.float32(s - 1), 0.0, 1.0) * keep[:, None]
+        return {
+            "atomic_flow": patches.astype(np.float32, copy=False),
+            "atomic_coords": coords.astype(np.float32, copy=False),
+            "atomic_mask": keep,
+        }
+
+    def _global_tokens(self, flow: np.ndarray) -> dict[str, np.ndarray]:
+        p, s = self.config.patch_size, self.config.image_size
+        small = cv2.resize(flow, (p, p), interpolation=cv2.INTER_AREA) * np.float32(p / s)
+        return {
+            "atomic_flow": small.reshape(1, p, p, 2).astype(np.float32, copy=False),
+            "atomic_coords": np.full((1, 2), 0.5, np.float32),
+            "atomic_mask": np.ones(1, np.float32),
+        }
+
+
+def extract_clip(
+    frames: np.ndarray,
+    foreground: np.ndarray | None = None,
+    config: AtomicConfig | None = None,
+    seed: int | None = 0,
+    *,
+    extractor: AtomicActionExtractor | None = None,
+) -> dict[str, np.ndarray]:
+    """Tokens of a whole clip: exactly :meth:`~AtomicActionExtractor.reset` then ``step``s.
+
+    Args:
+        frames: uint8 [T, H, W, 3], T >= 1, H = W = image_size.
+        foreground: None (motion foreground) or bool/uint8 [T, H, W].
+        config: extraction parameters (ignored when ``extractor`` is given).
+        seed: seeds the point sampling.
+        extractor: reuse this extractor (and its models) instead of building one.
+
+    Returns:
+        dict of ``ATOMIC_KEYS`` with a leading T axis; entry 0 is the all-zero reset entry.
+    """
+    ext = extractor or AtomicActionExtractor(config)
+    s = ext.config.image_size
+    if not isinstance(frames, np.ndarray) or frames.ndim != 4 or len(frames) == 0:
+        raise ValueError(
+            f"frames must be a uint8 array [T, {s}, {s}, 3] with T >= 1, "
+            f"got {getattr(frames, 'shape', type(frames).__name__)}"
+        )
+    if foreground is not None and (
+        not isinstance(foreground, np.ndarray) or foreground.shape != frames.shape[:3]
+    ):
+        raise ValueError(
+            f"foreground must be None or [T, H, W] = {frames.shape[:3]}, "
+            f"got {getattr(foreground, 'shape', type(foreground).__name__)}"
+        )
+    out = empty_tokens(ext.config, len(frames))
+    masks = [None] * len(frames) if foreground is None else foreground
+    ext.reset(frames[0], foreground=masks[0], seed=seed)
+    for t in range(1, len(frames)):
+        tokens = ext.step(frames[t], foreground=masks[t])
+        for key in ATOMIC_KEYS:
+            out[key][t] = tokens[key]
+    return out
