@@ -1,0 +1,71 @@
+"""IntrinsicBonus: shape, sign, queue filling, determinism, novelty ordering, state round trip."""
+
+import pytest
+import torch
+
+from agents.intrinsic import IntrinsicBonus
+
+
+def features(seed: int, batch: int = 4, steps: int = 10, dim: int = 32, shift: float = 0.0):
+    generator = torch.Generator().manual_seed(seed)
+    return torch.randn(batch, steps, dim, generator=generator) + shift
+
+
+def test_shape_and_non_negative():
+    bonus = IntrinsicBonus(feature_dim=32, queue_size=256)
+    out = bonus(features(0).requires_grad_())
+    assert out.shape == (4, 10)
+    assert out.dtype == torch.float32 and not out.requires_grad
+    assert torch.all(out >= 0) and torch.all(torch.isfinite(out))
+
+
+def test_queue_fills_up_to_its_size():
+    bonus = IntrinsicBonus(feature_dim=32, queue_size=100)
+    bonus(features(0))  # 40 points
+    assert bonus.queue_count == 40
+    bonus(features(1))
+    bonus(features(2))
+    assert bonus.queue_count == 100  # capped
+    assert bonus.queue.abs().sum(dim=1).gt(0).all()
+
+
+def test_deterministic_under_seed():
+    a, b = IntrinsicBonus(32, seed=7), IntrinsicBonus(32, seed=7)
+    for step in range(3):
+        torch.testing.assert_close(a(features(step)), b(features(step)))
+    c = IntrinsicBonus(32, seed=8)
+    assert not torch.equal(c.projection, a.projection)
+
+
+def test_larger_for_novel_features():
+    bonus = IntrinsicBonus(feature_dim=32, k=8, queue_size=512, avg_window=1)
+    for step in range(10):  # familiar region around the origin
+        bonus(features(step, batch=8))
+    familiar = features(100, batch=2)
+    novel = features(101, batch=2, shift=6.0)
+    out = bonus(torch.cat([familiar, novel]))
+    assert out[2:].min() > out[:2].max()
+
+
+def test_window_average_smooths_features():
+    # With a window of 5, a single-step spike is diluted; with a window of 1 it is not.
+    spike = torch.zeros(1, 10, 8)
+    spike[0, 9] = 10.0
+    ref = torch.zeros(6, 10, 8)
+    raw, smooth = IntrinsicBonus(8, avg_window=1, k=4), IntrinsicBonus(8, avg_window=5, k=4)
+    for model in (raw, smooth):
+        model(ref)
+    assert raw(spike)[0, 5] < 1e-6  # steps 5..9 average includes the spike only with window 5
+    assert smooth(spike)[0, 5] > 0
+
+
+def test_state_dict_round_trip_and_bad_input():
+    bonus = IntrinsicBonus(32, queue_size=64, seed=1)
+    bonus(features(0))
+    copy = IntrinsicBonus(32, queue_size=64, seed=99)
+    copy.load_state_dict(bonus.state_dict())
+    torch.testing.assert_close(copy(features(5)), bonus(features(5)))
+    with pytest.raises(ValueError, match="features must have shape"):
+        bonus(torch.zeros(4, 32))
+    with pytest.raises(ValueError, match="queue"):
+        IntrinsicBonus(32, queue_size=16).load_state_dict(bonus.state_dict())
