@@ -1,0 +1,262 @@
+"""Random fixed-length windows of the atomic-action cache, as torch batches for pre-training.
+
+:class:`ClipSampler` reads a cache folder written by ``drp extract``
+(:mod:`drp_models.extract`) and draws, per sample, one video uniformly among those with at least
+``seq_len`` frames and a uniform random window of ``seq_len`` contiguous frames in it (IPV/DRP on
+SSV2: one random 25-frame window per video).
+
+The first step of a window keeps its tokens: index ``t0`` of a window carries ``u_{t0-1}``, the
+motion ``o_{t0-1} -> o_{t0}`` measured when the whole video was extracted, which is real data
+(only index 0 of a video, which has no previous frame, is all zero with mask 0). ``is_first``
+marks the start of each window so that a recurrent model resets its state there.
+
+Memory: shards are uncompressed npz files; their members are memory-mapped (``mmap=True``, the
+default), so a corpus larger than RAM is served from the page cache and only the sampled windows
+are read. ``mmap=False`` loads every shard into memory (faster for small corpora).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from drp_envs.atomic import AtomicConfig
+from drp_models.extract import META_FILE, SHARD_GLOB, SHARD_MEMBERS, extract_corpus
+
+FRAME_KEYS = ("pixels", "atomic_flow", "atomic_coords", "atomic_mask")
+
+
+def _mmap_npz_member(path: Path, archive: zipfile.ZipFile, name: str) -> np.ndarray | None:
+    """Memory-map member ``name`` of an uncompressed npz, or ``None`` if it cannot be mapped."""
+    info = archive.getinfo(name + ".npy")
+    if info.compress_type != zipfile.ZIP_STORED:
+        return None
+    with open(path, "rb") as handle:
+        handle.seek(info.header_offset)
+        local = handle.read(30)  # the zip local file header: name and extra lengths at 26, 28
+        name_len = int.from_bytes(local[26:28], "little")
+        extra_len = int.from_bytes(local[28:30], "little")
+        handle.seek(info.header_offset + 30 + name_len + extra_len)
+        version = np.lib.format.read_magic(handle)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(handle)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(handle)
+        else:
+            return None
+        if dtype.hasobject:
+            return None
+        offset = handle.tell()
+    if int(np.prod(shape)) == 0:
+        return np.zeros(shape, dtype)
+    order = "F" if fortran else "C"
+    return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape, order=order)
+
+
+def _load_shard(path: Path, mmap: bool) -> dict[str, np.ndarray]:
+    with zipfile.ZipFile(path) as archive:
+        names = {n.removesuffix(".npy") for n in archive.namelist()}
+        missing = [m for m in SHARD_MEMBERS if m not in names]
+        if missing:
+            raise ValueError(f"{path} is not an atomic-action shard: missing {missing}")
+        arrays: dict[str, np.ndarray] = {}
+        if mmap:
+            for key in FRAME_KEYS:
+                mapped = _mmap_npz_member(path, archive, key)
+                if mapped is not None:
+                    arrays[key] = mapped
+    with np.load(path, allow_pickle=False) as npz:
+        for key in SHARD_MEMBERS:
+            if key not in arrays:
+                arrays[key] = npz[key]
+    return arrays
+
+
+def read_cache_config(cache_dir: str | Path) -> AtomicConfig:
+    """The :class:`AtomicConfig` a cache folder was built with (from its ``meta.json``)."""
+    meta_path = Path(cache_dir) / META_FILE
+    if not meta_path.is_file():
+        raise ValueError(f"{cache_dir} is not an atomic-action cache: no {META_FILE}")
+    stored = json.loads(meta_path.read_text())["atomic_config"]
+    known = {f.name for f in dataclasses.fields(AtomicConfig)}
+    return AtomicConfig(**{k: v for k, v in stored.items() if k in known})
+
+
+class ClipSampler:
+    """Random ``seq_len``-frame windows of a cached corpus, as batches of torch tensors.
+
+    Args:
+        cache_dir: a folder written by ``drp extract`` (``meta.json`` + ``shard-*.npz``).
+        seq_len: frames per window T (IPV/DRP: 25); shorter videos are never drawn.
+        seed: base seed of the sampling stream.
+        rank, world_size: this process's place in a distributed job; each rank draws from its
+            own stream (seeded by ``(seed, rank)``), over all videos.
+        mmap: memory-map the shards instead of loading them.
+
+    Raises:
+        ValueError: no shard in ``cache_dir``, shards of different splits mixed, or no video as
+            long as ``seq_len``.
+    """
+
+    def __init__(
+        self,
+        cache_dir: str | Path,
+        seq_len: int = 25,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        mmap: bool = True,
+    ) -> None:
+        if not isinstance(seq_len, int) or seq_len < 1:
+            raise ValueError(f"seq_len must be an int >= 1, got {seq_len!r}")
+        if not isinstance(world_size, int) or world_size < 1:
+            raise ValueError(f"world_size must be an int >= 1, got {world_size!r}")
+        if not isinstance(rank, int) or not 0 <= rank < world_size:
+            raise ValueError(f"rank must be an int in [0, {world_size}), got {rank!r}")
+        self.cache_dir = Path(cache_dir)
+        self.seq_len = seq_len
+        self.rank, self.world_size = rank, world_size
+        self.config = read_cache_config(self.cache_dir)
+        paths = sorted(self.cache_dir.glob(SHARD_GLOB))
+        if not paths:
+            raise ValueError(
+                f"no shards ({SHARD_GLOB}) in {self.cache_dir}: build them with "
+                f"`drp extract --data VIDEOS --out {self.cache_dir}`"
+            )
+        splits = {p.name.split("-of-")[1] for p in paths}
+        if len(splits) > 1:
+            raise ValueError(
+                f"{self.cache_dir} mixes shards of different --num-shards ({sorted(splits)}); "
+                "keep one split per cache folder"
+            )
+        self._shards = [_load_shard(p, mmap) for p in paths]
+        self._check_shapes(paths)
+        ids, labels, index = [], [], []
+        for s, shard in enumerate(self._shards):
+            spans = zip(shard["offsets"], shard["lengths"], strict=True)
+            for v, (offset, length) in enumerate(spans):
+                if length >= seq_len:
+                    ids.append(str(shard["ids"][v]))
+                    labels.append(str(shard["labels"][v]) or None)
+                    index.append((s, int(offset), int(length)))
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"{self.cache_dir} holds a video id in more than one shard")
+        if not ids:
+            lengths = [int(n) for shard in self._shards for n in shard["lengths"]]
+            raise ValueError(
+                f"no video in {self.cache_dir} has >= seq_len={seq_len} frames "
+                f"({len(lengths)} videos, longest {max(lengths, default=0)})"
+            )
+        self.ids: list[str] = ids
+        self.labels: list[str | None] = labels
+        self._index = np.array(index, dtype=np.int64)
+        self._rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(rank,)))
+
+    def _check_shapes(self, paths: list[Path]) -> None:
+        k, p, s = self.config.tokens_per_frame, self.config.patch_size, self.config.image_size
+        expected = {
+            "pixels": (s, s, 3),
+            "atomic_flow": (k, p, p, 2),
+            "atomic_coords": (k, 2),
+            "atomic_mask": (k,),
+        }
+        for path, shard in zip(paths, self._shards, strict=True):
+            for key, shape in expected.items():
+                if shard[key].shape[1:] != shape:
+                    raise ValueError(
+                        f"{path.name}: {key} has frame shape {shard[key].shape[1:]}, "
+                        f"expected {shape} from {META_FILE}"
+                    )
+
+    @property
+    def num_videos(self) -> int:
+        """Videos long enough to be drawn."""
+        return len(self.ids)
+
+    def video(self, index: int) -> dict[str, np.ndarray]:
+        """All frames and tokens of video ``index`` (numpy, as stored)."""
+        shard, offset, length = self._index[index]
+        return {k: np.asarray(self._shards[shard][k][offset : offset + length]) for k in FRAME_KEYS}
+
+    def sample(self, batch_size: int) -> dict[str, torch.Tensor | list]:
+        """A batch of random windows.
+
+        Returns:
+            ``pixels`` uint8 [B, T, S, S, 3], ``atomic_flow`` float32 [B, T, K, P, P, 2],
+            ``atomic_coords`` float32 [B, T, K, 2], ``atomic_mask`` float32 [B, T, K],
+            ``is_first`` bool [B, T] (True at t=0), ``label`` list of B labels (str or None),
+            ``video_index`` int64 [B] and ``start`` int64 [B] (where each window was cut).
+        """
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+        t = self.seq_len
+        videos = self._rng.integers(self.num_videos, size=batch_size)
+        lengths = self._index[videos, 2]
+        starts = self._rng.integers(lengths - t + 1)  # uniform in [0, length - T]
+        parts: dict[str, list[np.ndarray]] = {k: [] for k in FRAME_KEYS}
+        for video, start in zip(videos, starts, strict=True):
+            shard, offset, _ = self._index[video]
+            for key in FRAME_KEYS:
+                parts[key].append(self._shards[shard][key][offset + start : offset + start + t])
+        is_first = torch.zeros(batch_size, t, dtype=torch.bool)
+        is_first[:, 0] = True
+        return {
+            "pixels": torch.from_numpy(np.stack(parts["pixels"])),
+            "atomic_flow": torch.from_numpy(np.stack(parts["atomic_flow"]).astype(np.float32)),
+            "atomic_coords": torch.from_numpy(np.stack(parts["atomic_coords"]).astype(np.float32)),
+            "atomic_mask": torch.from_numpy(np.stack(parts["atomic_mask"]).astype(np.float32)),
+            "is_first": is_first,
+            "label": [self.labels[v] for v in videos],
+            "video_index": torch.from_numpy(videos.astype(np.int64)),
+            "start": torch.from_numpy(starts.astype(np.int64)),
+        }
+
+    @classmethod
+    def from_data(
+        cls,
+        path: str | Path,
+        cache_dir: str | Path | None = None,
+        seq_len: int = 25,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        config: AtomicConfig | None = None,
+        min_frames: int | None = None,
+        progress: bool = True,
+        mmap: bool = True,
+    ) -> ClipSampler:
+        """A sampler over ``path``: a cache folder, or raw videos extracted into ``cache_dir``.
+
+        Raw videos are extracted in one shard (with ``min_frames`` defaulting to ``seq_len``)
+        unless ``cache_dir`` already holds a finished shard. For a large corpus run
+        ``drp extract --shard i --num-shards n`` in parallel first and pass the cache folder.
+
+        Args:
+            path: a cache folder (with ``meta.json``) or a corpus of videos.
+            cache_dir: where to extract raw videos (default ``<path>/.drp-cache``).
+            config: atomic-action settings for extraction (default :class:`AtomicConfig`).
+            Other arguments: as for :class:`ClipSampler` and ``extract_corpus``.
+        """
+        path = Path(path)
+        cache = path / ".drp-cache" if cache_dir is None else Path(cache_dir)
+        if (path / META_FILE).is_file():
+            cache = path
+        elif not any(cache.glob(SHARD_GLOB)):
+            extract_corpus(
+                path,
+                cache,
+                config=config,
+                min_frames=seq_len if min_frames is None else min_frames,
+                seed=seed,
+                progress=progress,
+            )
+        if config is not None and read_cache_config(cache) != config:
+            raise ValueError(
+                f"the cache {cache} was built with {read_cache_config(cache)}, not {config}"
+            )
+        return cls(cache, seq_len=seq_len, seed=seed, rank=rank, world_size=world_size, mmap=mmap)
