@@ -1,0 +1,279 @@
+"""The project-wide ``drp`` command line.
+
+Each package registers its own subcommands; this module adds the fine-tuning ones::
+
+    drp preview  ...   (drp_envs.cli)          render an environment and its atomic actions
+    drp extract  ...   (drp_models.extract)    atomic-action cache of a video corpus
+    drp videos   ...   (drp_models.sim_corpus) a video corpus rendered from the simulators
+    drp pretrain ...   (drp_models.pretrain)   Algorithm 1
+    drp finetune --env DRP/Reach-v0 --pretrained PATH --variant drp --steps N --seed S \
+                 --logdir DIR [--preset small|paper] [--num-envs N] [--set key=value ...]
+    drp eval     --checkpoint PATH [--env ID] --episodes 10 [--video out.mp4]
+    drp plot     LOGDIR... --out curves.png [--metric eval/score] [--label-by name]
+
+Bad input (an unknown variant or env, a missing checkpoint, an env without atomic actions, an
+unknown ``--set`` field) prints one ``drp <command>: error: ...`` line and exits with code 2
+before any training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+# (module, function) pairs that register other packages' subcommands.
+EXTERNAL_COMMANDS: tuple[tuple[str, str], ...] = (
+    ("drp_envs.cli", "add_commands"),
+    ("drp_models.extract", "add_command"),
+    ("drp_models.sim_corpus", "add_command"),
+    ("drp_models.pretrain", "add_command"),
+)
+
+
+class UsageError(ValueError):
+    """Bad command-line input: reported on one line with exit code 2."""
+
+
+def _fail(command: str, message: str) -> int:
+    print(f"drp {command}: error: {message}", file=sys.stderr)
+    return 2
+
+
+def parse_overrides(pairs: Sequence[str]) -> dict[str, str]:
+    """``["key=value", ...]`` -> ``{"key": "value"}`` (values stay strings; the config converts)."""
+    overrides: dict[str, str] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise UsageError(f"--set expects key=value, got {pair!r}")
+        overrides[key.strip()] = value.strip()
+    return overrides
+
+
+def default_logdir(variant: str, env_id: str, seed: int) -> Path:
+    """``runs/<variant>-<task>-seed<S>``, e.g. ``runs/drp-reach-seed0`` (plots group by it)."""
+    task = env_id.split("/")[-1].rsplit("-v", 1)[0].lower()
+    return Path("runs") / f"{variant}-{task}-seed{seed}"
+
+
+def _check_env_id(env_id: str) -> None:
+    import gymnasium as gym
+
+    import drp_envs  # noqa: F401  (registers the DRP/* ids)
+    from drp_envs.registration import ENV_IDS
+
+    if env_id not in gym.registry:
+        raise UsageError(f"unknown environment {env_id!r}; DRP environments: {', '.join(ENV_IDS)}")
+
+
+def _check_pretrained(path: str) -> None:
+    from drp_models.pretrained import resolve_pretrained
+
+    try:
+        resolve_pretrained(path)
+    except (FileNotFoundError, ValueError) as err:
+        raise UsageError(str(err)) from err
+
+
+def _print_result(result: dict, label: str) -> None:
+    score = result["score"]
+    extra = (
+        f", success rate {result['success_rate']:.3f}"
+        if result.get("success_rate") is not None
+        else ""
+    )
+    print(f"{label}: score {score:.3f} over {result['episodes']} episodes{extra}")
+    print(json.dumps(result))
+
+
+# ------------------------------------------------------------------------------------ finetune
+def _finetune(args: argparse.Namespace) -> int:
+    from agents.variants import get_variant
+
+    try:
+        variant = get_variant(args.variant)
+        if args.steps < 0:
+            raise UsageError(f"--steps must be >= 0, got {args.steps}")
+        if args.num_envs < 1:
+            raise UsageError(f"--num-envs must be >= 1, got {args.num_envs}")
+        overrides = parse_overrides(args.set or [])
+        _check_env_id(args.env)
+        if variant.pretrained and args.pretrained is None:
+            raise UsageError(
+                f"variant {variant.name!r} needs --pretrained PATH (a folder written by "
+                "drp pretrain); only 'scratch' runs without one"
+            )
+        if args.pretrained is not None:
+            _check_pretrained(args.pretrained)
+        logdir = Path(args.logdir) if args.logdir else default_logdir(variant.name, args.env,
+                                                                       args.seed)
+        from agents.finetuner import Finetuner
+
+        finetuner = Finetuner.from_env(
+            args.env,
+            pretrained=args.pretrained,
+            variant=variant.name,
+            preset=args.preset,
+            seed=args.seed,
+            logdir=logdir,
+            num_envs=args.num_envs,
+            device=args.device,
+            **overrides,
+        )
+    except (ValueError, FileNotFoundError) as err:  # bad input, found before any training
+        return _fail("finetune", str(err))
+    if finetuner.env_steps:
+        print(f"resuming {logdir} at env step {finetuner.env_steps}")
+    finetuner.train(args.steps, progress=not args.quiet)
+    result = finetuner.evaluate(episodes=args.eval_episodes)
+    _print_result(result, f"{args.env} {variant.name} seed {args.seed} after {args.steps} steps")
+    print(f"run folder: {logdir}")
+    return 0
+
+
+def _add_finetune(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "finetune",
+        help="fine-tune on an environment (Algorithm 2); re-running on a logdir resumes it",
+        description="Fine-tune a Dreamer-style agent on the pre-trained DRP models "
+        "(Algorithm 2), evaluate it and print the score. Re-running on the same --logdir "
+        "resumes from its latest checkpoint (replay included).",
+    )
+    parser.add_argument("--env", required=True, help="environment id, e.g. DRP/Reach-v0")
+    parser.add_argument("--pretrained", default=None,
+                        help="pre-trained folder or shipped name (not needed for scratch)")
+    parser.add_argument("--variant", default="drp", help="drp (default), scratch, ipv, no-dyn, "
+                        "no-coord-emb, no-temp-emb, no-intra, no-inter, global-flow, mlp-adapter")
+    parser.add_argument("--steps", type=int, required=True, help="total env steps to train to")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--logdir", default=None,
+                        help="run folder (default runs/<variant>-<task>-seed<S>)")
+    parser.add_argument("--preset", choices=("small", "paper"), default="small")
+    parser.add_argument("--num-envs", type=int, default=1, help="parallel training envs")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="override a FinetuneConfig field (repeatable)")
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--device", default=None, help="cpu, cuda, ... (default: automatic)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(func=_finetune)
+
+
+# ---------------------------------------------------------------------------------------- eval
+def _eval(args: argparse.Namespace) -> int:
+    try:
+        if args.episodes < 1:
+            raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
+        if args.checkpoint is None and not args.random:
+            raise UsageError("give --checkpoint PATH (or --random for a random policy)")
+        if args.random and args.env is None:
+            raise UsageError("--random needs --env ID")
+        if args.env is not None:
+            _check_env_id(args.env)
+        if not args.random and not Path(args.checkpoint).exists():
+            raise UsageError(f"no checkpoint at {args.checkpoint}")
+        from agents.evaluation import random_policy, run_episodes
+
+        if args.random:
+            import gymnasium as gym
+
+            env = gym.make(args.env)
+            policy = random_policy(env.action_space, args.seed)
+            env.close()
+            env_id, label = args.env, f"{args.env} random policy"
+        else:
+            path = Path(args.checkpoint)
+            from agents.finetuner import Finetuner
+
+            finetuner = Finetuner.load(path, device=args.device)
+            policy = finetuner.policy()
+            env_id = args.env or finetuner.env_id
+            label = f"{env_id} {path}"
+    except (ValueError, FileNotFoundError) as err:
+        return _fail("eval", str(err))
+    result = run_episodes(env_id, policy, episodes=args.episodes, seed=args.seed,
+                          video_path=args.video)
+    _print_result(result, label)
+    if args.video:
+        print(f"video: {args.video}")
+    return 0
+
+
+def _add_eval(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("eval", help="evaluate a fine-tuned checkpoint (actor mode)",
+                            description="Run episodes with a checkpoint's policy (or a random "
+                            "policy) and print the score: mean return on DMCR, success rate on "
+                            "Meta-World.")
+    parser.add_argument("--checkpoint", default=None, help="checkpoint file or run folder")
+    parser.add_argument("--env", default=None, help="environment id (default: the checkpoint's)")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--video", default=None, help="write the first episode to this mp4")
+    parser.add_argument("--random", action="store_true", help="evaluate a random policy")
+    parser.add_argument("--device", default=None)
+    parser.set_defaults(func=_eval)
+
+
+# ---------------------------------------------------------------------------------------- plot
+def _plot(args: argparse.Namespace) -> int:
+    from agents.plotting import plot_runs
+
+    try:
+        out = plot_runs(args.logdirs, args.out, metric=args.metric, label_by=args.label_by,
+                        band=args.band)
+    except ValueError as err:
+        return _fail("plot", str(err))
+    print(f"wrote {out}")
+    return 0
+
+
+def _add_plot(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("plot", help="learning curves (mean and spread over seeds)",
+                            description="Plot a metric of metrics.jsonl against env steps, one "
+                            "curve per run name without its seed suffix (or per config field).")
+    parser.add_argument("logdirs", nargs="+", help="run folders or folders of run folders")
+    parser.add_argument("--out", default="curves.png", help="PNG to write")
+    parser.add_argument("--metric", default="eval/score")
+    parser.add_argument("--label-by", default="name",
+                        help="'name' or config key(s), e.g. variant or variant,env_id")
+    parser.add_argument("--band", choices=("minmax", "std", "none"), default="minmax")
+    parser.set_defaults(func=_plot)
+
+
+# ------------------------------------------------------------------------------------ parser
+def build_parser() -> argparse.ArgumentParser:
+    """The ``drp`` parser with every package's subcommands registered."""
+    parser = argparse.ArgumentParser(
+        prog="drp", description="DRP: RL pre-training from videos (Deconstruct-Recompose)."
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for module_name, function in EXTERNAL_COMMANDS:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as err:
+            if err.name != module_name:  # the module exists but one of its imports is missing
+                raise
+            continue  # not written yet: its subcommand is simply absent
+        getattr(module, function)(sub)
+    _add_finetune(sub)
+    _add_eval(sub)
+    _add_plot(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``drp`` command; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help(sys.stderr)
+        return 2
+    code = args.func(args)
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""The ``drp`` command line: subcommands, bad input -> exit 2, plot end to end."""
+
+import argparse
+
+import pytest
+
+from agents.cli import build_parser, main, parse_overrides
+from agents.variants import VARIANTS
+from drp_models.runs import RunLogger
+
+
+def subcommands(parser: argparse.ArgumentParser) -> set[str]:
+    actions = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return set(actions[0].choices)
+
+
+def test_parser_has_all_subcommands():
+    names = subcommands(build_parser())
+    assert {"preview", "extract", "videos", "pretrain", "finetune", "eval", "plot"} <= names
+
+
+def test_bad_variant_exits_2_with_the_list(capsys):
+    code = main(["finetune", "--env", "DRP/Reach-v0", "--variant", "nope", "--steps", "10"])
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "nope" in err
+    for name in VARIANTS:
+        assert name in err
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["finetune", "--env", "DRP/Nope-v0", "--steps", "10", "--variant", "scratch"],
+         "unknown environment"),
+        (["finetune", "--env", "DRP/Reach-v0", "--steps", "10"], "--pretrained"),
+        (["finetune", "--env", "DRP/Reach-v0", "--steps", "10", "--pretrained", "/no/such"],
+         "/no/such"),
+        (["finetune", "--env", "DRP/Reach-v0", "--steps", "10", "--variant", "scratch",
+          "--set", "oops"], "key=value"),
+        (["eval", "--checkpoint", "/no/such/ckpt.pt", "--env", "DRP/Reach-v0"], "no checkpoint"),
+        (["eval", "--env", "DRP/Reach-v0"], "--checkpoint"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(argv, needle, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err
+
+
+def test_parse_overrides():
+    assert parse_overrides(["prefill=50", "batch_size = 4"]) == {"prefill": "50",
+                                                                "batch_size": "4"}
+
+
+def test_no_command_prints_help_and_exits_2(capsys):
+    assert main([]) == 2
+    assert "finetune" in capsys.readouterr().err
+
+
+def test_plot_end_to_end(tmp_path, capsys):
+    for seed in range(3):
+        with RunLogger(tmp_path / "runs" / f"drp-reach-seed{seed}", {"variant": "drp"},
+                       tensorboard=False) as logger:
+            for step in (0, 500, 1000):
+                logger.log(step, {"eval/score": step / 1000 + seed})
+    out = tmp_path / "curves.png"
+    assert main(["plot", str(tmp_path / "runs"), "--out", str(out)]) == 0
+    assert out.is_file() and out.stat().st_size > 1000
+    assert str(out) in capsys.readouterr().out
+    assert main(["plot", str(tmp_path / "runs"), "--out", str(out), "--metric", "x"]) == 2
