@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import cv2
 import numpy as np
 import pytest
@@ -306,3 +308,41 @@ def test_bad_frames_and_masks_raise_value_error():
 def test_bad_config_values_raise_value_error(field, value):
     with pytest.raises(ValueError, match=field):
         AtomicConfig(**{field: value})
+
+
+class FarnebackFlow:
+    """A second real flow model through the FlowEstimator interface (OpenCV Farneback)."""
+
+    def __call__(self, prev_rgb: np.ndarray, next_rgb: np.ndarray) -> np.ndarray:
+        prev = cv2.cvtColor(prev_rgb, cv2.COLOR_RGB2GRAY)
+        nxt = cv2.cvtColor(next_rgb, cv2.COLOR_RGB2GRAY)
+        return cv2.calcOpticalFlowFarneback(prev, nxt, None, 0.5, 2, 9, 3, 5, 1.1, 0)
+
+
+def test_a_plugged_in_flow_model_is_used_and_its_output_checked():
+    frames = shifted_frames(2, 1.0, -1.0)
+    ext = AtomicActionExtractor(AtomicConfig(), flow=FarnebackFlow())
+    ext.reset(frames[0], foreground=CENTRE, seed=0)
+    tokens = ext.step(frames[1], foreground=CENTRE)
+    np.testing.assert_array_equal(ext.last_flow, FarnebackFlow()(frames[0], frames[1]))
+    centres = tokens["atomic_flow"][:, 8, 8][tokens["atomic_mask"] > 0]
+    assert np.abs(centres.mean(axis=0) - [1.0, -1.0]).max() < 0.3
+    broken = AtomicActionExtractor(AtomicConfig(), flow=lambda a, b: np.zeros((S, S)))
+    broken.reset(frames[0], seed=0)
+    with pytest.raises(ValueError, match="flow estimator"):
+        broken.step(frames[1])
+    with pytest.raises(ValueError, match="seed"):
+        ext.reset(frames[0], seed="zero")
+
+
+def test_a_copied_extractor_continues_identically():
+    frames = shifted_frames(6, 1.0, 0.5)
+    ext = AtomicActionExtractor(AtomicConfig())
+    ext.reset(frames[0], foreground=CENTRE, seed=3)
+    for frame in frames[1:3]:
+        ext.step(frame, foreground=CENTRE)
+    twin = pickle.loads(pickle.dumps(ext))
+    for frame in frames[3:]:
+        a, b = ext.step(frame, foreground=CENTRE), twin.step(frame, foreground=CENTRE)
+        for key in ATOMIC_KEYS:
+            np.testing.assert_array_equal(a[key], b[key])

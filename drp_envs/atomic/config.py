@@ -51,7 +51,8 @@ class AtomicConfig:
             seeded random draw among them, so the seed changes the point set.
         lk_window: side of the pyramidal Lucas-Kanade search window (odd, pixels).
         lk_levels: pyramid levels of Lucas-Kanade above the base image.
-        fb_max_error: largest forward-backward tracking error (pixels) of a kept point.
+        fb_max_error: largest forward-backward tracking error (pixels) of a kept point
+            (2 px: on 64 x 64 walker-run frames 1 px dropped 4.3 points a step, 2 px 3.1).
         foreground_min_flow: motion foreground (videos): smallest flow magnitude (pixels,
             after removing the median flow of the frame) that can count as moving; the
             adaptive (Otsu) threshold never goes below it.
@@ -72,7 +73,7 @@ class AtomicConfig:
     candidate_factor: int = 3
     lk_window: int = 9
     lk_levels: int = 2
-    fb_max_error: float = 1.0
+    fb_max_error: float = 2.0
     foreground_min_flow: float = 0.5
     foreground_kernel: int = 3
     dis_preset: Literal["ultrafast", "fast", "medium"] = "medium"

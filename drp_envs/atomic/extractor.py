@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from drp_envs.atomic.config import AtomicConfig
 from drp_envs.atomic.flow import DISFlow, FlowEstimator
@@ -104,11 +105,22 @@ class AtomicActionExtractor:
         s, p = cfg.image_size, cfg.patch_size
         self._before = p // 2  # rows/columns of the window before its centre
         self._padded = np.zeros((s + p - 1, s + p - 1, 2), np.float32)
-        self._offsets = np.arange(p)
+        # windows[y, x] is the P x P window (as [2, P, P]) of the padded flow centred on (x, y).
+        self._windows = sliding_window_view(self._padded, (p, p), axis=(0, 1))
         self._prev_frame: np.ndarray | None = None
         self._prev_foreground: np.ndarray | None = None
         self.last_flow: np.ndarray | None = None
         """float32 [H, W, 2]: the dense flow of the last step (None after reset)."""
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        del state["_windows"]  # a view of _padded: a pickled copy would stop seeing new flow
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        p = self.config.patch_size
+        self._windows = sliding_window_view(self._padded, (p, p), axis=(0, 1))
 
     def reset(
         self, frame: np.ndarray, foreground: np.ndarray | None = None, seed: int | None = None
@@ -117,6 +129,8 @@ class AtomicActionExtractor:
 
         Returns the all-zero tokens (no previous frame).
         """
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer)):
+            raise ValueError(f"seed must be an int or None, got {seed!r}")
         s = self.config.image_size
         self._prev_frame = check_frame(frame, s).copy()
         fg = check_foreground(foreground, s)
@@ -140,7 +154,13 @@ class AtomicActionExtractor:
         frame = check_frame(frame, s)
         fg_next = check_foreground(foreground, s)
         prev = self._prev_frame
-        flow = np.clip(self.flow(prev, frame), -s, s)
+        flow = self.flow(prev, frame)
+        if not isinstance(flow, np.ndarray) or flow.shape != (s, s, 2):
+            raise ValueError(
+                f"flow estimator {type(self.flow).__name__} must return [{s}, {s}, 2], "
+                f"got {getattr(flow, 'shape', type(flow).__name__)}"
+            )
+        flow = np.clip(flow, -s, s, dtype=np.float32)
         self.last_flow = flow
         if cfg.mode == "global":
             tokens = self._global_tokens(flow)
@@ -163,14 +183,13 @@ class AtomicActionExtractor:
         b = self._before
         self._padded[b : b + s, b : b + s] = flow
         centre = np.clip(np.rint(positions).astype(np.intp), 0, s - 1)
-        rows = centre[:, 1, None] + self._offsets  # [K, P] rows of the padded array
-        cols = centre[:, 0, None] + self._offsets
-        patches = self._padded[rows[:, :, None], cols[:, None, :]]  # [K, P, P, 2]
         keep = valid.astype(np.float32)
-        patches *= keep[:, None, None, None]
+        windows = self._windows[centre[:, 1], centre[:, 0]].transpose(0, 2, 3, 1)
+        patches = np.empty((len(keep), cfg.patch_size, cfg.patch_size, 2), np.float32)
+        np.multiply(windows, keep[:, None, None, None], out=patches)
         coords = np.clip(positions / np.float32(s - 1), 0.0, 1.0) * keep[:, None]
         return {
-            "atomic_flow": patches.astype(np.float32, copy=False),
+            "atomic_flow": patches,
             "atomic_coords": coords.astype(np.float32, copy=False),
             "atomic_mask": keep,
         }

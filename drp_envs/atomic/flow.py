@@ -37,6 +37,12 @@ class DISFlow:
         self.preset = preset
         self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[preset])
 
+    def __getstate__(self) -> dict:
+        return {"preset": self.preset}  # the OpenCV object does not pickle; it holds no state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["preset"])
+
     def __call__(self, prev_rgb: np.ndarray, next_rgb: np.ndarray) -> np.ndarray:
         prev_gray = cv2.cvtColor(prev_rgb, cv2.COLOR_RGB2GRAY)
         next_gray = cv2.cvtColor(next_rgb, cv2.COLOR_RGB2GRAY)

@@ -140,52 +140,65 @@ class LKTracker:
         fg = foreground.astype(np.uint8)
         if not fg.any():
             return np.zeros((0, 2), np.float32)
-        allowed = fg.copy()
-        radius = int(np.ceil(cfg.min_distance))
-        if radius > 0:
-            for x, y in np.rint(existing).astype(int):
-                cv2.circle(allowed, (int(x), int(y)), radius, 0, thickness=-1)
+        # The strongest corners may sit next to the existing points: ask for enough of them.
+        corners = cv2.goodFeaturesToTrack(
+            gray,
+            maxCorners=count * cfg.candidate_factor + len(existing),
+            qualityLevel=cfg.feature_quality,
+            minDistance=cfg.min_distance,
+            mask=fg,
+        )
         chosen = np.zeros((0, 2), np.float32)
-        if allowed.any():
-            corners = cv2.goodFeaturesToTrack(
-                gray,
-                maxCorners=count * cfg.candidate_factor,
-                qualityLevel=cfg.feature_quality,
-                minDistance=cfg.min_distance,
-                mask=allowed,
-            )
-            if corners is not None:
-                corners = corners.reshape(-1, 2).astype(np.float32)
-                if len(corners) > count:
-                    corners = corners[self._rng.choice(len(corners), count, replace=False)]
-                chosen = corners
-        if len(chosen) < count:
-            extra = self._random_pixels(allowed, count - len(chosen), chosen, cfg.min_distance)
-            chosen = np.concatenate([chosen, extra])
-        if len(chosen) < count:
-            extra = self._random_pixels(fg, count - len(chosen), chosen, 0.0)
-            chosen = np.concatenate([chosen, extra])
+        if corners is not None:
+            corners = corners.reshape(-1, 2).astype(np.float32)
+            corners = corners[_far_from(corners, existing, cfg.min_distance)]
+            if len(corners) > count:
+                corners = corners[self._rng.choice(len(corners), count, replace=False)]
+            chosen = corners
+        # Too few features: random foreground pixels, min_distance apart, then merely distinct.
+        for min_distance in (cfg.min_distance, 0.0):
+            if len(chosen) < count:
+                taken = np.concatenate([existing, chosen])
+                extra = self._random_pixels(fg, count - len(chosen), taken, min_distance)
+                chosen = np.concatenate([chosen, extra])
         return chosen
 
     def _random_pixels(
         self, mask: np.ndarray, count: int, taken: np.ndarray, min_distance: float
     ) -> np.ndarray:
-        """Random distinct pixels of ``mask``, ``min_distance`` from ``taken`` and each other."""
+        """Random distinct pixels of ``mask``, ``min_distance`` from ``taken`` and each other.
+
+        Greedy over a seeded random order of the pixels: a pixel is kept if it is far enough
+        from every pixel kept before it. The order is scanned in blocks (the result is that of
+        one full scan) so that the usual case touches only a few dozen pixels.
+        """
         rows, cols = np.nonzero(mask)
         cand = np.stack([cols, rows], axis=1).astype(np.float32)
-        if len(cand) == 0:
-            return np.zeros((0, 2), np.float32)
         cand = cand[self._rng.permutation(len(cand))]
-        min_d2 = max(min_distance, 0.5) ** 2  # distinct pixels at least
-        alive = np.ones(len(cand), bool)
-        for p in taken:
-            alive &= ((cand - p) ** 2).sum(axis=1) >= min_d2
-        picked = []
-        for _ in range(count):
-            hits = np.flatnonzero(alive)
-            if hits.size == 0:
+        min_d2 = max(min_distance, 0.5) ** 2
+        picked = np.zeros((0, 2), np.float32)
+        block = max(32, 8 * count)
+        for start in range(0, len(cand), block):
+            part = cand[start : start + block]
+            part = part[_far_from(part, np.concatenate([taken, picked]), min_distance)]
+            if len(part) == 0:
+                continue
+            far = ((part[:, None, :] - part[None, :, :]) ** 2).sum(axis=-1) >= min_d2
+            alive = np.ones(len(part), bool)
+            keep = []
+            while len(picked) + len(keep) < count and alive.any():
+                i = int(np.argmax(alive))
+                keep.append(i)
+                alive &= far[i]
+            picked = np.concatenate([picked, part[keep]])
+            if len(picked) >= count:
                 break
-            p = cand[hits[0]]
-            picked.append(p)
-            alive &= ((cand - p) ** 2).sum(axis=1) >= min_d2
-        return np.array(picked, np.float32).reshape(-1, 2)
+        return picked
+
+
+def _far_from(points: np.ndarray, others: np.ndarray, min_distance: float) -> np.ndarray:
+    """bool [N]: which ``points`` are at least ``min_distance`` (and > 0.5 px) from ``others``."""
+    if len(others) == 0:
+        return np.ones(len(points), bool)
+    d2 = ((points[:, None, :] - others[None, :, :]) ** 2).sum(axis=-1).min(axis=1)
+    return d2 >= max(min_distance, 0.5) ** 2
