@@ -213,6 +213,7 @@ class DMCBackend:
         self.episode_steps = int(sim_steps) // self.action_repeat
         self._steps = 0
         self._running = False
+        self._closed = False
 
     @property
     def vary(self) -> tuple[str, ...]:
@@ -257,4 +258,6 @@ class DMCBackend:
     def close(self) -> None:
         """Release the dm_control environment and its render contexts."""
         self._running = False
-        self.physics.free()
+        if not self._closed:
+            self._closed = True
+            self.physics.free()
