@@ -179,6 +179,9 @@ def test_same_seed_same_tokens_different_seed_different_points():
     for key in ATOMIC_KEYS:
         np.testing.assert_array_equal(a[key], b[key])
     assert not np.array_equal(a["atomic_coords"][1], c["atomic_coords"][1])
+    as_uint8 = extract_clip(frames, foreground=fg.astype(np.uint8) * 255, seed=1)
+    for key in ATOMIC_KEYS:
+        np.testing.assert_array_equal(a[key], as_uint8[key])
 
 
 def test_a_point_whose_region_stops_moving_for_a_window_is_resampled():

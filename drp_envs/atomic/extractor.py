@@ -32,7 +32,9 @@ from drp_envs.atomic.tracker import LKTracker, PointTracker
 ATOMIC_KEYS: tuple[str, ...] = ("atomic_flow", "atomic_coords", "atomic_mask")
 
 
-def empty_tokens(config: AtomicConfig | None = None, num_steps: int | None = None) -> dict:
+def empty_tokens(
+    config: AtomicConfig | None = None, num_steps: int | None = None
+) -> dict[str, np.ndarray]:
     """All-zero tokens (the reset entry); with ``num_steps`` a leading time axis of that length."""
     cfg = config or AtomicConfig()
     k, p = cfg.tokens_per_frame, cfg.patch_size
