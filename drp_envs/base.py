@@ -47,9 +47,9 @@ class SimBackend(Protocol):
     def close(self) -> None: ...
 
 
-def observation_space(num_points: int, patch_size: int, image_size: int) -> spaces.Dict:
-    """The Dict space of DESIGN.md's observation contract."""
-    k, p, s = num_points, patch_size, image_size
+def observation_space(config: AtomicConfig) -> spaces.Dict:
+    """The Dict space of DESIGN.md's observation contract for an extractor configuration."""
+    k, p, s = config.tokens_per_frame, config.patch_size, config.image_size
     return spaces.Dict(
         {
             "pixels": spaces.Box(0, 255, (s, s, 3), np.uint8),
@@ -69,6 +69,8 @@ class DRPEnv(gym.Env):
         patch_size: P, side of each flow patch.
         image_size: side of the square frames.
         render_mode: ``None`` or ``"rgb_array"`` (returns the current frame).
+        atomic_mode: ``"local"`` (K patches at tracked points) or ``"global"`` (one token: the
+            whole flow field resized to P x P, the paper's Global Flow ablation).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
@@ -80,6 +82,7 @@ class DRPEnv(gym.Env):
         patch_size: int = 16,
         image_size: int = 64,
         render_mode: str | None = None,
+        atomic_mode: str = "local",
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -87,11 +90,11 @@ class DRPEnv(gym.Env):
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": backend.render_fps}
         self.atomic_config = AtomicConfig(
-            num_points=num_points, patch_size=patch_size, image_size=image_size
+            num_points=num_points, patch_size=patch_size, image_size=image_size, mode=atomic_mode
         )
         self.extractor = AtomicActionExtractor(self.atomic_config)
         self.action_space = backend.action_space
-        self.observation_space = observation_space(num_points, patch_size, image_size)
+        self.observation_space = observation_space(self.atomic_config)
         self._frame: np.ndarray | None = None
         self._foreground: np.ndarray | None = None
 
