@@ -1,0 +1,587 @@
+"""DRP pre-training from videos (Algorithm 1 of the supplementary), as one loop.
+
+``pretrain(cfg, logdir)`` trains a `DRPModel` on an atomic-action cache (or on raw videos, which it
+extracts first), writes a run folder (config.json, metrics.jsonl, TensorBoard events, checkpoints,
+losses.png) and finally the pre-trained weights in ``logdir/pretrained/`` (`save_pretrained`).
+
+Calling it again on the same logdir resumes from the latest checkpoint: same step counter, same
+optimizer state, same random streams (torch, numpy, python, the MAE masking generator and the clip
+sampler), so a run killed and restarted continues as if it had not been killed.
+
+Schedules:
+- ``"sequential"`` (the main paper): Deconstruct first (L_MAE, Eq. 5, only) for
+  ``deconstruct_fraction`` of the steps, then Recompose (L_dyn, Eq. 6).
+- ``"joint"``: L = mae_weight * L_MAE + L_dyn at every step.
+An action-free model (``action_source="none"``, the IPV baseline) has no a^agg to learn: it trains
+L_dyn only, whatever the schedule.
+
+Distributed: under ``torchrun`` (WORLD_SIZE > 1) each process joins the process group (gloo on
+CPU, nccl on CUDA), the model is wrapped in DistributedDataParallel, every rank samples its own clip
+stream, ``batch_size`` is the global batch (split evenly over the ranks), rank 0 logs and saves.
+
+Command line: ``drp pretrain --preset small --data PATH --steps N --logdir DIR`` or
+``python -m drp_models.pretrain ...`` (same arguments).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import os
+import random
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from drp_models.checkpoint import (
+    capture_rng_state,
+    checkpoint_path,
+    latest_checkpoint,
+    load_checkpoint,
+    prune_checkpoints,
+    restore_rng_state,
+    save_checkpoint,
+)
+from drp_models.config import ModelConfig, config_from_dict, config_to_dict, get_preset
+from drp_models.device import autocast, default_device
+from drp_models.pretrained import config_differences, save_pretrained
+from drp_models.runs import RunLogger, read_metrics
+
+SCHEDULES = ("sequential", "joint")
+DECONSTRUCT = ("deconstruct",)
+RECOMPOSE = ("recompose",)
+JOINT = ("deconstruct", "recompose")
+
+# Ablations of the paper, as switches of the model config (Sections 11.1 and main paper).
+ABLATIONS: dict[str, tuple[str, str, Any]] = {
+    "no-coord-emb": ("dae", "use_coord_emb", False),  # DRP w/o Coord. Emb.
+    "no-temp-emb": ("dae", "use_temp_emb", False),  # DRP w/o Temp. Emb.
+    "no-intra": ("dae", "use_intra", False),  # w/o Intra-Atten
+    "no-inter": ("dae", "use_inter", False),  # w/o Inter-Atten
+    "global-flow": ("dae", "global_flow", True),  # Global Flow: one whole-field token per frame
+    "action-free": ("", "action_source", "none"),  # IPV baseline: action-free latent model
+}
+
+
+@dataclass
+class PretrainConfig:
+    """Everything one pre-training run needs; Table 5 values are the defaults."""
+
+    preset: str = "small"  # model preset ("small" | "paper"), used when model is None
+    model: ModelConfig | None = None  # explicit model config (overrides preset)
+    data: str | None = None  # raw video corpus or an atomic-action cache folder (drp extract)
+    cache_dir: str | None = None  # where raw videos are extracted (default: <logdir>-atomic)
+    seq_len: int = 25  # video segment length T (Table 5)
+    batch_size: int = 16  # clips per update, global over all DDP ranks (Table 5)
+    lr: float = 3e-4  # Adam learning rate (Table 5)
+    adam_eps: float = 1e-5  # Adam epsilon (IPV / DreamerV2)
+    grad_clip: float = 100.0  # global gradient-norm clip (IPV / DreamerV2)
+    steps: int = 600_000  # training iterations (Table 5: 6e5)
+    schedule: str = "sequential"  # "sequential" (Deconstruct, then Recompose) | "joint"
+    deconstruct_fraction: float = 0.5  # sequential: share of the steps spent on L_MAE only
+    log_every: int = 100  # steps between metrics.jsonl / TensorBoard entries (means over them)
+    save_every: int = 5000  # steps between checkpoints
+    keep_checkpoints: int = 2  # newest checkpoints kept on disk
+    seed: int = 0
+    amp: bool = True  # bf16 autocast on CUDA (never on CPU)
+    device: str | None = None  # default: cuda if available, else cpu
+    progress: bool = True  # tqdm progress bar (rank 0)
+
+    def __post_init__(self) -> None:
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        if not 0.0 <= self.deconstruct_fraction <= 1.0:
+            raise ValueError(
+                f"deconstruct_fraction must be in [0, 1], got {self.deconstruct_fraction}"
+            )
+        for name in ("seq_len", "batch_size", "steps", "log_every", "save_every",
+                     "keep_checkpoints"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"PretrainConfig.{name} must be an int >= 1, got {value!r}")
+        if self.lr <= 0 or self.adam_eps <= 0 or self.grad_clip <= 0:
+            raise ValueError("PretrainConfig.lr, adam_eps and grad_clip must be > 0")
+
+    def model_config(self) -> ModelConfig:
+        """The model config of the run: ``model`` if given, else the preset's."""
+        return self.model if self.model is not None else get_preset(self.preset)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form (the model config resolved), as written to the run's config.json."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "model"}
+        d["model"] = config_to_dict(self.model_config())
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PretrainConfig:
+        """Inverse of `to_dict`."""
+        d = dict(d)
+        model = d.pop("model", None)
+        return cls(**d, model=config_from_dict(model) if model is not None else None)
+
+
+def apply_ablation(cfg: ModelConfig, name: str) -> ModelConfig:
+    """A copy of ``cfg`` with one of `ABLATIONS` switched on."""
+    if name not in ABLATIONS:
+        raise ValueError(f"unknown ablation {name!r}; known: {', '.join(ABLATIONS)}")
+    part, key, value = ABLATIONS[name]
+    if part:
+        sub = dataclasses.replace(getattr(cfg, part), **{key: value})
+        return dataclasses.replace(cfg, **{part: sub})
+    return dataclasses.replace(cfg, **{key: value})
+
+
+def stages_at(cfg: PretrainConfig, model_cfg: ModelConfig, step: int) -> tuple[str, ...]:
+    """Which losses the update at ``step`` (0-based) optimizes under the run's schedule."""
+    if model_cfg.action_source == "none":
+        return RECOMPOSE  # the action-free baseline has no DAE to deconstruct with
+    if cfg.schedule == "joint":
+        return JOINT
+    return DECONSTRUCT if step < round(cfg.deconstruct_fraction * cfg.steps) else RECOMPOSE
+
+
+# ----------------------------------------------------------------------------- pieces of the run
+
+
+@dataclass
+class _Dist:
+    """Where this process stands in a (possibly single-process) distributed run."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    owns_group: bool = False  # this call initialised the process group (and tears it down)
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+
+def _init_distributed() -> _Dist:
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size <= 1:
+        return _Dist()
+    owns = False
+    if not dist.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        dist.init_process_group(backend=backend)
+        owns = True
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if torch.cuda.is_available():
+        torch.cuda.set_device(local_rank)
+    return _Dist(dist.get_rank(), dist.get_world_size(), local_rank, owns)
+
+
+def _pick_device(cfg: PretrainConfig, ctx: _Dist) -> torch.device:
+    if cfg.device is not None:
+        device = torch.device(cfg.device)
+    else:
+        device = default_device()
+    if device.type == "cuda" and ctx.enabled:
+        device = torch.device("cuda", ctx.local_rank)
+    return device
+
+
+def atomic_config_for(model_cfg: ModelConfig, **overrides: Any):
+    """The atomic-action extraction settings the model's DAE expects (K, P, image size, mode)."""
+    from drp_envs.atomic import AtomicConfig
+
+    dae = model_cfg.dae
+    kwargs = {
+        "num_points": 16 if dae.global_flow else dae.num_points,
+        "patch_size": dae.patch_size,
+        "image_size": model_cfg.image.image_size,
+        "mode": "global" if dae.global_flow else "local",
+    }
+    kwargs.update(overrides)
+    return AtomicConfig(**kwargs)
+
+
+def _is_cache(path: Path) -> bool:
+    from drp_models.extract import META_FILE
+
+    return path.is_dir() and (path / META_FILE).is_file()
+
+
+def _check_data_fits_model(atomic: Any, model_cfg: ModelConfig, where: Path) -> None:
+    """Refuse an atomic-action cache whose shapes the model cannot read."""
+    dae = model_cfg.dae
+    wanted = {
+        "tokens per frame": dae.num_points,
+        "patch size": dae.patch_size,
+        "image size": model_cfg.image.image_size,
+        "mode": "global" if dae.global_flow else "local",
+    }
+    found = {
+        "tokens per frame": atomic.tokens_per_frame,
+        "patch size": atomic.patch_size,
+        "image size": atomic.image_size,
+        "mode": atomic.mode,
+    }
+    diffs = [f"{k}: cache {found[k]!r} vs model {wanted[k]!r}" for k in wanted
+             if wanted[k] != found[k]]
+    if diffs:
+        raise ValueError(f"atomic-action cache {where} does not fit the model: " + "; ".join(diffs)
+                         + " (extract again with matching --num-points/--patch-size/--mode)")
+
+
+def _open_sampler(cfg: PretrainConfig, model_cfg: ModelConfig, logdir: Path, ctx: _Dist):
+    """Line 2 of Algorithm 1: the unlabeled video dataset D, as a clip sampler over its cache."""
+    from drp_models.dataset import ClipSampler
+    from drp_models.extract import extract_corpus
+
+    if cfg.data is None:
+        raise ValueError("PretrainConfig.data is required: a video corpus or an extract cache")
+    data = Path(cfg.data).expanduser()
+    if not data.exists():
+        raise FileNotFoundError(f"pre-training data {data} does not exist")
+    if _is_cache(data):
+        cache = data
+    else:
+        cache = Path(cfg.cache_dir) if cfg.cache_dir else logdir.parent / f"{logdir.name}-atomic"
+        if ctx.rank == 0:  # one extraction; finished shards are never rebuilt
+            extract_corpus(data, cache, config=atomic_config_for(model_cfg),
+                           min_frames=cfg.seq_len, seed=cfg.seed, progress=cfg.progress)
+        if ctx.enabled:
+            dist.barrier()
+    sampler = ClipSampler(cache, seq_len=cfg.seq_len, seed=cfg.seed, rank=ctx.rank,
+                          world_size=ctx.world_size)
+    _check_data_fits_model(sampler.config, model_cfg, cache)
+    return sampler
+
+
+def _sampler_rng(sampler: Any) -> np.random.Generator | None:
+    rng = getattr(sampler, "rng", None) or getattr(sampler, "_rng", None)
+    return rng if isinstance(rng, np.random.Generator) else None
+
+
+def _sampler_state(sampler: Any) -> Any:
+    """The clip sampler's random state (its own ``state_dict`` when it has one)."""
+    if hasattr(sampler, "state_dict"):
+        return {"state_dict": sampler.state_dict()}
+    rng = _sampler_rng(sampler)
+    return None if rng is None else {"bit_generator": rng.bit_generator.state}
+
+
+def _load_sampler_state(sampler: Any, state: Any) -> None:
+    if state is None:
+        return
+    if "state_dict" in state:
+        sampler.load_state_dict(state["state_dict"])
+    elif (rng := _sampler_rng(sampler)) is not None:
+        rng.bit_generator.state = state["bit_generator"]
+
+
+class _Losses(torch.nn.Module):
+    """Routes `DRPModel.losses` through ``forward`` so that DistributedDataParallel sees it."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: dict, generator: torch.Generator, stages: tuple[str, ...]):
+        return self.model.losses(batch, generator=generator, stages=stages)
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v
+            for k, v in batch.items()}
+
+
+def _mean_over_ranks(values: dict[str, float], ctx: _Dist, device: torch.device) -> dict:
+    if not ctx.enabled or not values:
+        return values
+    keys = sorted(values)
+    t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=device)
+    dist.all_reduce(t)
+    return dict(zip(keys, (t / ctx.world_size).tolist(), strict=True))
+
+
+def _gather(obj: Any, ctx: _Dist) -> list[Any]:
+    if not ctx.enabled:
+        return [obj]
+    out: list[Any] = [None] * ctx.world_size
+    dist.all_gather_object(out, obj)
+    return out
+
+
+def _checksum(model: torch.nn.Module) -> float:
+    """Sum of all parameters (float64): equal on every DDP rank while they stay in sync."""
+    with torch.no_grad():
+        return float(sum(p.double().sum() for p in model.parameters()))
+
+
+def plot_losses(logdir: str | Path, out: str | Path | None = None) -> Path | None:
+    """Plot every logged metric whose name contains "loss" to ``logdir/losses.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    entries = read_metrics(logdir)
+    names = sorted({k for e in entries for k in e if "loss" in k})
+    out = Path(out) if out is not None else Path(logdir) / "losses.png"
+    fig, axes = plt.subplots(len(names) or 1, 1, figsize=(7, 2.4 * max(len(names), 1)),
+                             squeeze=False)
+    for ax, name in zip(axes[:, 0], names, strict=False):
+        points = [(e["step"], e[name]) for e in entries if e.get(name) is not None]
+        if points:
+            ax.plot(*zip(*points, strict=True), lw=1.2)
+        ax.set_ylabel(name, fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("step")
+    fig.suptitle(f"DRP pre-training: {Path(logdir).name}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def _model_card(cfg: PretrainConfig, step: int, atomic: Any) -> str:
+    return (
+        "# DRP pre-trained model\n\n"
+        "Dual-Attention Encoder (+ MAE decoder) and latent dynamics model (RSSM, conv image\n"
+        "encoder/decoder), pre-trained by Algorithm 1 of DRP (CVPR 2026).\n\n"
+        f"- preset: {cfg.preset if cfg.model is None else 'custom'}\n"
+        f"- data: {cfg.data}\n"
+        f"- steps: {step} (schedule {cfg.schedule}), batch {cfg.batch_size} x T={cfg.seq_len}\n"
+        f"- atomic actions: {atomic}\n\n"
+        "Load with `drp_models.load_pretrained(<this folder>)`.\n"
+    )
+
+
+# ----------------------------------------------------------------------------- Algorithm 1
+
+
+def pretrain(cfg: PretrainConfig, logdir: str | Path) -> Path:
+    """Run (or resume) DRP pre-training; returns the folder of the final pre-trained weights."""
+    from drp_models.model import DRPModel
+
+    logdir = Path(logdir)
+    ctx = _init_distributed()
+    device = _pick_device(cfg, ctx)
+    if cfg.batch_size % ctx.world_size:
+        raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the "
+                         f"{ctx.world_size} DDP processes")
+    model_cfg = cfg.model_config()
+    torch.manual_seed(cfg.seed + ctx.rank)
+    np.random.seed(cfg.seed + ctx.rank)
+    random.seed(cfg.seed + ctx.rank)
+
+    # Line 1: initialize DAE (zeta), latent dynamics model (theta), image encoder and decoder.
+    model = DRPModel(model_cfg).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
+    masking = torch.Generator(device=device)  # draws the MAE masks (Eq. 5)
+    masking.manual_seed(cfg.seed * 1000 + ctx.rank)
+    # Line 2: load the unlabeled video dataset D.
+    sampler = _open_sampler(cfg, model_cfg, logdir, ctx)
+
+    step = 0
+    resume = latest_checkpoint(logdir)
+    if resume is not None:
+        state = load_checkpoint(resume, map_location=device)
+        diffs = config_differences(state["model_config"], config_to_dict(model_cfg))
+        if diffs:
+            raise ValueError(f"{logdir} holds a run of another model ({'; '.join(diffs)}); "
+                             "use a new --logdir")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        step = int(state["step"])
+        if state["world_size"] == ctx.world_size:
+            mine = state["ranks"][ctx.rank]
+            restore_rng_state(mine["rng"])
+            masking.set_state(mine["masking"].cpu())
+            _load_sampler_state(sampler, mine["sampler"])
+    losses = _Losses(model)
+    if ctx.enabled:
+        losses = DistributedDataParallel(
+            losses, device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=True,  # each stage of the schedule trains part of the model
+        )
+    logger = RunLogger(logdir, config=cfg.to_dict(), resume_step=step, rank=ctx.rank)
+    amp = autocast(device) if cfg.amp else contextlib.nullcontext()
+    local_batch = cfg.batch_size // ctx.world_size
+    bar = tqdm(total=cfg.steps, initial=step, desc="pretrain", unit="step",
+               disable=not cfg.progress or ctx.rank != 0)
+    sums: dict[str, float] = {}
+    count, tick = 0, time.perf_counter()
+
+    def save(at: int) -> None:
+        ranks = _gather({"rng": capture_rng_state(), "masking": masking.get_state(),
+                         "sampler": _sampler_state(sampler),
+                         "param_checksum": _checksum(model)}, ctx)
+        if len({r["param_checksum"] for r in ranks}) > 1:
+            raise RuntimeError(f"DDP ranks hold different parameters at step {at}")
+        if ctx.rank == 0:
+            save_checkpoint(checkpoint_path(logdir, at), {
+                "step": at, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                "model_config": config_to_dict(model_cfg), "pretrain_config": cfg.to_dict(),
+                "world_size": ctx.world_size, "ranks": ranks,
+            })
+            prune_checkpoints(logdir, keep=cfg.keep_checkpoints)
+
+    model.train()
+    while step < cfg.steps:  # Line 3: for every iteration
+        # Line 4: randomly sample videos o_{1:T} ~ D (pixels + their atomic actions).
+        batch = _to_device(sampler.sample(local_batch), device)
+        # Lines 5-8 (flow, foreground mask M_1, K tracked keypoints, patches u_t^k) are not redone
+        # here: `drp extract` precomputed them once per video; the batch carries u_t^k as
+        # atomic_flow / atomic_coords / atomic_mask.
+        stages = stages_at(cfg, model_cfg, step)
+        with amp:
+            # Lines 9-10: tokenize u_t^k, prepend [MAT], encode with the DAE (+ L_MAE, Eq. 5).
+            # Line 11: a^agg_t from the updated [MAT]. Line 12: z_t ~ q(z_t | z_{t-1}, a^agg_{t-1},
+            # o_t). Line 13: L_dyn of Eq. 6. (All inside DRPModel.losses, per `stages`.)
+            loss, metrics = losses(batch, masking, stages)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        optimizer.step()
+        step += 1
+
+        for k, v in {**metrics, "grad_norm": grad_norm}.items():
+            sums[k] = sums.get(k, 0.0) + float(v)
+        count += 1
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            now = time.perf_counter()
+            means = _mean_over_ranks({k: v / count for k, v in sums.items()}, ctx, device)
+            means["clips_per_s"] = count * cfg.batch_size / max(now - tick, 1e-9)
+            means["stage_recompose"] = float("recompose" in stages)
+            logger.log(step, {f"pretrain/{k}": v for k, v in means.items()})
+            bar.set_postfix(loss=f"{means['loss']:.3f}", refresh=False)
+            sums, count, tick = {}, 0, now
+        if step % cfg.save_every == 0 or step == cfg.steps:
+            save(step)
+        bar.update(1)
+    bar.close()
+
+    out = logdir / "pretrained"
+    if ctx.rank == 0:
+        atomic = dataclasses.asdict(sampler.config)
+        save_pretrained(model, out, extra={"atomic": atomic, "steps": step,
+                                           "pretrain": cfg.to_dict()},
+                        model_card=_model_card(cfg, step, atomic))
+        plot_losses(logdir)
+    logger.close()
+    if ctx.enabled:
+        dist.barrier()
+        if ctx.owns_group:
+            dist.destroy_process_group()
+    return out
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def apply_overrides(cfg: ModelConfig, assignments: Sequence[str]) -> ModelConfig:
+    """Apply ``section.field=value`` (or ``field=value``) assignments to a model config."""
+    for item in assignments:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set expects key=value, got {item!r}")
+        part, _, name = key.rpartition(".")
+        target = getattr(cfg, part) if part else cfg
+        if part not in ("", "dae", "rssm", "image") or not dataclasses.is_dataclass(target):
+            raise ValueError(f"--set {key}: the section must be dae, rssm or image")
+        fields = {f.name for f in dataclasses.fields(target)}
+        if name not in fields:
+            raise ValueError(f"--set {key}: unknown field; {part or 'model'} fields: "
+                             f"{', '.join(sorted(fields))}")
+        new = dataclasses.replace(target, **{name: _parse_value(text)})
+        cfg = dataclasses.replace(cfg, **{part: new}) if part else new
+    return cfg
+
+
+def config_from_args(args: argparse.Namespace) -> PretrainConfig:
+    """The PretrainConfig an argparse namespace of `add_command`'s parser describes."""
+    model = get_preset(args.preset)
+    for name in args.ablation or []:
+        model = apply_ablation(model, name)
+    model = apply_overrides(model, args.set or [])
+    defaults = PretrainConfig()
+    return PretrainConfig(
+        preset=args.preset, model=model, data=args.data, cache_dir=args.cache_dir,
+        seq_len=args.seq_len, batch_size=args.batch_size, lr=args.lr, steps=args.steps,
+        schedule=args.schedule, deconstruct_fraction=args.deconstruct_fraction,
+        log_every=args.log_every, save_every=args.save_every, seed=args.seed,
+        amp=not args.no_amp, device=args.device, progress=not args.quiet,
+        adam_eps=defaults.adam_eps, grad_clip=defaults.grad_clip,
+    )
+
+
+def _run(args: argparse.Namespace) -> int:
+    out = pretrain(config_from_args(args), args.logdir)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"pre-trained weights: {out}")
+    return 0
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = PretrainConfig()
+    parser.add_argument("--preset", default=d.preset, choices=("small", "paper"))
+    parser.add_argument("--data", required=True,
+                        help="video corpus (extracted first, into --cache-dir) or extract cache")
+    parser.add_argument("--logdir", required=True, help="run folder (re-use it to resume)")
+    parser.add_argument("--steps", type=int, default=d.steps, help="training iterations")
+    parser.add_argument("--batch-size", type=int, default=d.batch_size, help="global batch")
+    parser.add_argument("--seq-len", type=int, default=d.seq_len, help="clip length T")
+    parser.add_argument("--lr", type=float, default=d.lr)
+    parser.add_argument("--schedule", default=d.schedule, choices=SCHEDULES)
+    parser.add_argument("--deconstruct-fraction", type=float, default=d.deconstruct_fraction)
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--ablation", action="append", choices=sorted(ABLATIONS),
+                        help="paper ablation (repeatable)")
+    parser.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE",
+                        help="override a model config field, e.g. dae.dim=32 (repeatable)")
+    parser.add_argument("--cache-dir", default=None, help="atomic-action cache for raw videos")
+    parser.add_argument("--log-every", type=int, default=d.log_every)
+    parser.add_argument("--save-every", type=int, default=d.save_every)
+    parser.add_argument("--device", default=None, help="default: cuda if available, else cpu")
+    parser.add_argument("--no-amp", action="store_true", help="no bf16 autocast on CUDA")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``drp pretrain`` on an argparse subparsers object."""
+    parser = subparsers.add_parser(
+        "pretrain", help="pre-train the DAE and latent dynamics model on videos (Algorithm 1)",
+        description=__doc__.split("\n\n")[0],
+    )
+    _add_arguments(parser)
+    parser.set_defaults(func=_run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m drp_models.pretrain``: the same arguments as ``drp pretrain``."""
+    parser = argparse.ArgumentParser(prog="python -m drp_models.pretrain",
+                                     description=__doc__.split("\n\n")[0])
+    _add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return _run(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,215 @@
+"""Pre-training (Algorithm 1): run folder, resume (extension and a real SIGKILL), DDP, CLI."""
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from drp_envs.atomic import AtomicConfig
+from drp_models.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from drp_models.config import DAEConfig, ImageConfig, ModelConfig, RSSMConfig, config_to_dict
+from drp_models.extract import extract_corpus
+from drp_models.pretrain import (
+    PretrainConfig,
+    add_command,
+    config_from_args,
+    main,
+    pretrain,
+    stages_at,
+)
+from drp_models.pretrained import load_pretrained
+from drp_models.runs import read_metrics
+from drp_models.video_io import write_video
+
+REPO = Path(__file__).resolve().parents[1]
+K, P = 4, 8
+TINY_ARGS = [
+    "--preset", "small",
+    "--set", f"dae.num_points={K}", "--set", f"dae.patch_size={P}", "--set", "dae.dim=32",
+    "--set", "dae.depth=1", "--set", "dae.heads=2", "--set", "dae.decoder_dim=16",
+    "--set", "dae.decoder_depth=1", "--set", "dae.decoder_heads=2",
+    "--set", "rssm.deter=32", "--set", "rssm.hidden=32", "--set", "rssm.stoch=4",
+    "--set", "rssm.classes=4", "--set", "image.cnn_depth=4",
+]
+
+
+def tiny_model() -> ModelConfig:
+    """The small preset shrunk further so that a test step takes milliseconds (TINY_ARGS)."""
+    small = ModelConfig(dae=DAEConfig(dim=64, depth=2, heads=4, decoder_dim=32, decoder_depth=1,
+                                      decoder_heads=2))
+    return ModelConfig(
+        dae=DAEConfig(num_points=K, patch_size=P, dim=32, depth=1, heads=2, decoder_dim=16,
+                      decoder_depth=1, decoder_heads=2),
+        rssm=RSSMConfig(deter=32, hidden=32, stoch=4, classes=4),
+        image=ImageConfig(cnn_depth=4),
+        action_source=small.action_source,
+    )
+
+
+def run_config(data, **overrides) -> PretrainConfig:
+    kwargs = dict(model=tiny_model(), data=str(data), seq_len=8, batch_size=2, steps=6,
+                  log_every=1, save_every=3, progress=False, schedule="joint")
+    kwargs.update(overrides)
+    return PretrainConfig(**kwargs)
+
+
+def _moving_squares(path: Path, frames: int, rng: np.random.Generator) -> None:
+    video = np.empty((frames, 64, 64, 3), np.uint8)
+    video[:] = rng.integers(0, 60, 3)
+    x, y = rng.uniform(8, 40, 2)
+    vx, vy = rng.uniform(-1.5, 1.5, 2)
+    color = rng.integers(120, 255, 3)
+    for t in range(frames):
+        xi, yi = int(x) % 48, int(y) % 48
+        video[t, yi:yi + 14, xi:xi + 14] = color
+        video[t, yi + 3:yi + 6, xi + 3:xi + 10] = 255 - color
+        x, y = x + vx, y + vy
+    write_video(path, video)
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory) -> tuple[Path, Path]:
+    """(raw video folder, its atomic-action cache): 4 synthetic videos of moving squares."""
+    root = tmp_path_factory.mktemp("corpus")
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        _moving_squares(root / "videos" / f"squares-{i}.mp4", 24, rng)
+    cache = root / "cache"
+    extract_corpus(root / "videos", cache, config=AtomicConfig(num_points=K, patch_size=P),
+                   min_frames=8, progress=False)
+    return root / "videos", cache
+
+
+def _env() -> dict:
+    return {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+
+
+def test_pretrain_from_raw_videos_writes_the_run_folder(corpus, tmp_path):
+    videos, _ = corpus
+    logdir = tmp_path / "run"
+    cfg = run_config(videos, schedule="sequential", deconstruct_fraction=0.5,
+                     cache_dir=str(tmp_path / "atomic"))
+    out = pretrain(cfg, logdir)
+    assert out == logdir / "pretrained"
+    assert (tmp_path / "atomic" / "meta.json").is_file()  # raw videos were extracted first
+    entries = read_metrics(logdir)
+    assert [e["step"] for e in entries] == [1, 2, 3, 4, 5, 6]
+    # sequential schedule: L_MAE only, then L_dyn only
+    assert [e["pretrain/stage_recompose"] for e in entries] == [0, 0, 0, 1, 1, 1]
+    assert "pretrain/mae_loss" in entries[0] and "pretrain/dyn_loss" not in entries[0]
+    assert "pretrain/dyn_loss" in entries[-1]
+    assert [s for s, _ in list_checkpoints(logdir)] == [3, 6]
+    assert json.loads((logdir / "config.json").read_text())["model"] == config_to_dict(
+        tiny_model())
+    assert list(logdir.glob("events.out.tfevents.*"))
+    assert (logdir / "losses.png").stat().st_size > 1000
+    model = load_pretrained(out, device="cpu")
+    final = load_checkpoint(latest_checkpoint(logdir))
+    for name, tensor in model.state_dict().items():
+        assert torch.equal(tensor, final["model"][name]), name
+    assert stages_at(cfg, tiny_model(), 2) == ("deconstruct",)
+    assert stages_at(cfg, tiny_model(), 3) == ("recompose",)
+
+
+def test_extending_a_run_continues_it_exactly(corpus, tmp_path):
+    _, cache = corpus
+    pretrain(run_config(cache, steps=4), tmp_path / "a")
+    pretrain(run_config(cache, steps=7), tmp_path / "a")  # same logdir: resume at step 4
+    pretrain(run_config(cache, steps=7), tmp_path / "b")  # one uninterrupted run
+    a, b = read_metrics(tmp_path / "a"), read_metrics(tmp_path / "b")
+    assert [e["step"] for e in a] == list(range(1, 8))
+    for ea, eb in zip(a, b, strict=True):
+        assert ea["pretrain/loss"] == eb["pretrain/loss"], ea["step"]
+    wa = load_pretrained(tmp_path / "a" / "pretrained", device="cpu").state_dict()
+    wb = load_pretrained(tmp_path / "b" / "pretrained", device="cpu").state_dict()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_killed_run_resumes_from_its_checkpoint(corpus, tmp_path):
+    _, cache = corpus
+    logdir = tmp_path / "killed"
+    args = ["--data", str(cache), "--logdir", str(logdir), "--seq-len", "8", "--batch-size", "2",
+            "--schedule", "joint", "--log-every", "1", "--save-every", "5", "--quiet", *TINY_ARGS]
+    proc = subprocess.Popen([sys.executable, "-m", "drp_models.pretrain", *args, "--steps", "5000"],
+                            cwd=REPO, env=_env(), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 90
+    while latest_checkpoint(logdir) is None:
+        assert proc.poll() is None, proc.stderr.read().decode()
+        assert time.monotonic() < deadline, "no checkpoint within 90 s"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = time.time()
+    saved_step = int(load_checkpoint(latest_checkpoint(logdir))["step"])
+    assert saved_step >= 5 and saved_step < 5000
+    assert main([*args, "--steps", str(saved_step + 3)]) == 0
+    entries = read_metrics(logdir)
+    steps = [e["step"] for e in entries]
+    assert steps == list(range(1, saved_step + 4))  # continued, no step repeated or lost
+    assert all(e["time"] < killed_at for e in entries if e["step"] <= saved_step)
+    assert all(e["time"] > killed_at for e in entries if e["step"] > saved_step)
+    assert load_checkpoint(latest_checkpoint(logdir))["step"] == saved_step + 3
+
+
+def test_two_process_ddp_run_keeps_parameters_in_sync(corpus, tmp_path):
+    _, cache = corpus
+    logdir = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--standalone",
+           "-m", "drp_models.pretrain", "--data", str(cache), "--logdir", str(logdir),
+           "--steps", "4", "--save-every", "2", "--log-every", "1", "--seq-len", "8",
+           "--batch-size", "2", "--schedule", "joint", "--quiet", *TINY_ARGS]
+    done = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, timeout=110)
+    assert done.returncode == 0, done.stderr.decode()[-3000:]
+    assert [e["step"] for e in read_metrics(logdir)] == [1, 2, 3, 4]  # rank 0 alone logs
+    state = load_checkpoint(latest_checkpoint(logdir))
+    assert state["world_size"] == 2 and state["step"] == 4
+    first, second = state["ranks"]
+    assert first["param_checksum"] == second["param_checksum"]
+    assert first["sampler"] != second["sampler"]  # each rank draws its own clip stream
+    assert (logdir / "pretrained" / "model.safetensors").is_file()
+
+
+def test_both_losses_fall_on_a_tiny_corpus(corpus, tmp_path):
+    _, cache = corpus
+    pretrain(run_config(cache, steps=40, lr=2e-3, save_every=40), tmp_path / "r")
+    entries = read_metrics(tmp_path / "r")
+    # -ln p(o|z) of a unit-variance Gaussian has the floor 0.5 ln(2 pi) per pixel value
+    floors = {"pretrain/mae_loss": 0.0, "pretrain/dyn_loss": 64 * 64 * 3 * 0.5 * np.log(2 * np.pi)}
+    for name, floor in floors.items():
+        values = np.array([e[name] for e in entries]) - floor
+        assert values[-8:].mean() < 0.7 * values[:8].mean(), name
+
+
+def test_cli_builds_the_config_and_rejects_bad_input(corpus, tmp_path, capsys):
+    _, cache = corpus
+    parser = argparse.ArgumentParser()
+    add_command(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["pretrain", "--data", str(cache), "--logdir", str(tmp_path / "x"),
+                              "--steps", "3", *TINY_ARGS])
+    assert args.func is not None
+    cfg = config_from_args(args)
+    assert cfg.model == tiny_model() and cfg.steps == 3 and cfg.batch_size == 16
+    ablated = parser.parse_args(["pretrain", "--data", "d", "--logdir", "l", "--ablation",
+                                 "action-free", "--ablation", "no-coord-emb", "--ablation",
+                                 "global-flow"])
+    model = config_from_args(ablated).model
+    assert model.action_source == "none" and not model.dae.use_coord_emb
+    assert model.dae.global_flow and model.dae.num_points == 1
+    with pytest.raises(SystemExit):
+        parser.parse_args(["pretrain", "--data", "d", "--logdir", "l", "--ablation", "nope"])
+    assert main(["--data", str(tmp_path / "missing"), "--logdir", str(tmp_path / "y")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    # the cache holds K=4 tokens of 8 x 8, the default small preset wants 16 of 16 x 16
+    with pytest.raises(ValueError, match=r"tokens per frame: cache 4 vs model 16"):
+        pretrain(PretrainConfig(data=str(cache), steps=1, progress=False), tmp_path / "z")
+    with pytest.raises(ValueError, match="schedule must be one of"):
+        PretrainConfig(schedule="alternating")
