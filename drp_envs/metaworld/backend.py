@@ -17,7 +17,9 @@ The backend owns three things Meta-World leaves to its caller:
 
 from __future__ import annotations
 
+import atexit
 import pickle
+import weakref
 from typing import Any
 
 import mujoco
@@ -30,6 +32,17 @@ EPISODE_STEPS = 500  # Meta-World's max_path_length; supplementary 10.2.2
 _FOREGROUND_GROUP = 5  # geom group (unused by Meta-World's assets) holding the moving visual geoms
 _HIDDEN_GROUP = 3  # a geom group no scene option shows (unused by Meta-World's assets)
 _DEPTH_MARGIN = 0.002  # metres a pixel must lie in front of the background to count as foreground
+
+
+_open_renderers: weakref.WeakSet[_CameraRenderer] = weakref.WeakSet()
+_exit_hook_registered = False
+
+
+def _close_open_renderers() -> None:
+    # Registered after MuJoCo's own EGL atexit hook, so it runs first: GL contexts still open at
+    # exit are freed while the display is alive (otherwise their finalizers raise EGL errors).
+    for renderer in list(_open_renderers):
+        renderer.close()
 
 
 def metaworld_task_names() -> list[str]:
@@ -82,6 +95,11 @@ class _CameraRenderer:
         self.size = image_size
         self._gl = mujoco.GLContext(image_size, image_size)
         self._gl.make_current()
+        global _exit_hook_registered
+        if not _exit_hook_registered:
+            atexit.register(_close_open_renderers)
+            _exit_hook_registered = True
+        _open_renderers.add(self)
         self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
         self._scene = mujoco.MjvScene(model, maxgeom=max(1000, 2 * model.ngeom))
