@@ -1,0 +1,184 @@
+"""Dual-Attention Encoder (DAE, Section 9): atomic-action tokens + [MAT] -> a^agg.
+
+Tokens (Fig. 9): content embedding (Linear over the flattened P x P x 2 flow patch, divided by
+``flow_scale``) + coordinate embedding (MLP over Fourier features of (x, y)) + temporal embedding
+(learned, indexed by the step in the clip). A learnable [MAT] token, with the temporal embedding,
+is prepended to each frame: X_t in R^{(K+1) x d}. After L Dual-Attention Blocks the updated [MAT]
+of frame t is a^agg_t.
+
+Deviations from the paper's equations, all for stability or because the paper leaves it open:
+
+- Pre-LN: both attention branches read LayerNorm(Z) (Eq. 17-18 write Attn(Z)); a final LayerNorm
+  follows the last block.
+- Multi-head attention (``heads``) scaled by 1/sqrt(d_head) instead of one head scaled 1/sqrt(d).
+- Validity: a token whose keypoint is invalid (mask 0) or hidden by the MAE is never a key, within
+  its frame (intra) nor for later frames (inter); its own inputs are zeroed before embedding, so
+  its flow/coords cannot reach any output. Each inter-frame query may always attend to itself, so
+  no row of the softmax is empty; [MAT] is always a key, so intra rows are never empty either.
+  Returned per-keypoint features of invalid / hidden tokens are set to zero.
+- ``use_intra=False`` ("w/o Intra-Atten"): tokens get no intra-frame update, but [MAT] still reads
+  the frame's valid tokens by attention (without it a^agg would carry no motion at all).
+- ``use_inter=False`` ("w/o Inter-Atten"): the inter-frame branch is dropped.
+
+There is no positional index over k, so permuting the keypoints permutes the per-keypoint outputs
+and leaves [MAT] unchanged; inter-frame attention is causal, so a^agg_t depends on frames <= t.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from drp_models.config import DAEConfig
+
+
+@dataclass
+class DAEOutput:
+    """mat: a^agg [B, T, dim] (the updated [MAT]); tokens: per-keypoint features [B, T, K, dim]."""
+
+    mat: Tensor
+    tokens: Tensor
+
+
+class CoordinateEmbedding(nn.Module):
+    """(x, y) in [0, 1] -> Fourier features (sin, cos at 2^i * pi) + raw -> 2-layer MLP."""
+
+    def __init__(self, dim: int, frequencies: int) -> None:
+        super().__init__()
+        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(frequencies), persistent=False)
+        in_dim = 2 + 4 * frequencies
+        self.net = nn.Sequential(nn.Linear(in_dim, dim), nn.GELU(), nn.Linear(dim, dim))
+
+    def forward(self, coords: Tensor) -> Tensor:
+        """coords [..., 2] -> [..., dim]."""
+        ang = coords[..., None] * self.freqs  # [..., 2, F]
+        feats = torch.cat([coords, ang.sin().flatten(-2), ang.cos().flatten(-2)], -1)
+        return self.net(feats)
+
+
+class Attention(nn.Module):
+    """Multi-head attention with separate query and key/value inputs and a boolean mask."""
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, xq: Tensor, xkv: Tensor, allowed: Tensor) -> Tensor:
+        """xq [N, Lq, d], xkv [N, Lk, d], allowed bool broadcastable to [N, 1, Lq, Lk]."""
+        n, lq, d = xq.shape
+        h = self.heads
+        q = self.q(xq).reshape(n, lq, h, d // h).transpose(1, 2)
+        k, v = self.kv(xkv).reshape(n, -1, 2, h, d // h).permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
+        return self.out(y.transpose(1, 2).reshape(n, lq, d))
+
+
+class DualAttentionBlock(nn.Module):
+    """Eq. 17-19 on Z [B, T, N, d] (N = K + 1, index 0 is [MAT]), with pre-LN attention."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, use_intra: bool = True,
+                 use_inter: bool = True) -> None:
+        super().__init__()
+        self.use_intra, self.use_inter = use_intra, use_inter
+        self.norm_intra = nn.LayerNorm(dim)
+        self.intra = Attention(dim, heads)  # W^intra_{Q,K,V} (Eq. 13)
+        self.norm_inter = nn.LayerNorm(dim) if use_inter else None
+        self.inter = Attention(dim, heads) if use_inter else None  # W^inter_{Q,K,V} (Eq. 15)
+        hidden = int(dim * mlp_ratio)
+        self.norm_mlp = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+
+    def forward(self, z: Tensor, key_ok: Tensor) -> Tensor:
+        """z [B, T, N, d]; key_ok bool [B, T, N]: which tokens may be attended."""
+        b, t, n, d = z.shape
+        x = self.norm_intra(z).reshape(b * t, n, d)
+        ok = key_ok.reshape(b * t, 1, 1, n)
+        if self.use_intra:
+            z = z + self.intra(x, x, ok).reshape(b, t, n, d)  # Eq. 17 (IntraAttn, Eq. 14)
+        else:  # only [MAT] reads the frame; tokens are not mixed
+            mat = self.intra(x[:, :1], x, ok).reshape(b, t, 1, d)
+            z = torch.cat([z[:, :, :1] + mat, z[:, :, 1:]], 2)
+        if self.use_inter:
+            x = self.norm_inter(z).permute(0, 2, 1, 3).reshape(b * n, t, d)
+            causal = torch.ones(t, t, dtype=torch.bool, device=z.device).tril()
+            keys = key_ok.permute(0, 2, 1).reshape(b * n, 1, 1, t)
+            eye = torch.eye(t, dtype=torch.bool, device=z.device)
+            allowed = (causal & keys) | eye  # Eq. 16 causal mask; self always allowed
+            y = self.inter(x, x, allowed).reshape(b, n, t, d).permute(0, 2, 1, 3)
+            z = z + y  # Eq. 18
+        return z + self.mlp(self.norm_mlp(z))  # Eq. 19
+
+
+def check_atomic_inputs(cfg: DAEConfig, flow: Tensor, coords: Tensor, mask: Tensor) -> None:
+    """Validate atomic-action shapes [B, T, K, P, P, 2], [B, T, K, 2], [B, T, K] against cfg."""
+    p = cfg.patch_size
+    if flow.dim() != 6 or tuple(flow.shape[3:]) != (p, p, 2):
+        raise ValueError(f"atomic_flow must be [B, T, K, {p}, {p}, 2], got {tuple(flow.shape)}")
+    b, t, k = flow.shape[:3]
+    if k != cfg.num_points:
+        hint = (" (global_flow: one token per frame, the whole flow field resized to P x P)"
+                if cfg.global_flow else "")
+        raise ValueError(f"expected K={cfg.num_points} atomic actions per frame{hint}, got K={k}")
+    if tuple(coords.shape) != (b, t, k, 2):
+        raise ValueError(f"atomic_coords must be [{b}, {t}, {k}, 2], got {tuple(coords.shape)}")
+    if tuple(mask.shape) != (b, t, k):
+        raise ValueError(f"atomic_mask must be [{b}, {t}, {k}], got {tuple(mask.shape)}")
+    if t > cfg.max_steps:
+        raise ValueError(f"clip length T={t} exceeds DAEConfig.max_steps={cfg.max_steps}")
+
+
+class DualAttentionEncoder(nn.Module):
+    """The DAE: atomic actions of a clip -> DAEOutput(mat=a^agg [B, T, dim], tokens)."""
+
+    def __init__(self, cfg: DAEConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.dim
+        self.patch_proj = nn.Linear(cfg.patch_numel, d)  # content embedding
+        self.coord_emb = None
+        if cfg.use_coord_emb:
+            self.coord_emb = CoordinateEmbedding(d, cfg.coord_frequencies)
+        self.temp_emb = None
+        if cfg.use_temp_emb:
+            self.temp_emb = nn.Parameter(torch.randn(cfg.max_steps, d) * 0.02)
+        self.mat_token = nn.Parameter(torch.randn(d) * 0.02)
+        self.blocks = nn.ModuleList(
+            DualAttentionBlock(d, cfg.heads, cfg.mlp_ratio, cfg.use_intra, cfg.use_inter)
+            for _ in range(cfg.depth)
+        )
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, flow: Tensor, coords: Tensor, mask: Tensor,
+                visible: Tensor | None = None) -> DAEOutput:
+        """flow [B, T, K, P, P, 2] (pixels), coords [B, T, K, 2], mask [B, T, K] (1 valid);
+        visible: optional bool [B, T, K], False for tokens hidden by the MAE."""
+        check_atomic_inputs(self.cfg, flow, coords, mask)
+        b, t, k = mask.shape
+        ok = mask > 0.5
+        if visible is not None:
+            if tuple(visible.shape) != (b, t, k):
+                raise ValueError(f"visible must be [{b}, {t}, {k}], got {tuple(visible.shape)}")
+            ok = ok & visible.bool()
+        dtype = self.patch_proj.weight.dtype
+        flow = torch.where(ok[..., None, None, None], flow.to(dtype) / self.cfg.flow_scale, 0.0)
+        tok = self.patch_proj(flow.reshape(b, t, k, -1))
+        if self.coord_emb is not None:
+            tok = tok + self.coord_emb(torch.where(ok[..., None], coords.to(dtype), 0.0))
+        mat = self.mat_token.expand(b, t, 1, -1)
+        if self.temp_emb is not None:
+            temp = self.temp_emb[:t][None, :, None]
+            tok, mat = tok + temp, mat + temp
+        z = torch.cat([mat, tok], 2)
+        key_ok = torch.cat([torch.ones_like(ok[..., :1]), ok], 2)
+        for block in self.blocks:
+            z = block(z, key_ok)
+        z = self.norm(z)
+        tokens = torch.where(ok[..., None], z[:, :, 1:], 0.0)
+        return DAEOutput(mat=z[:, :, 0], tokens=tokens)

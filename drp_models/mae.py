@@ -1,0 +1,138 @@
+"""Deconstruct stage: masked autoencoding of atomic actions (Eq. 5) around the DAE.
+
+Masking: in every frame (b, t) a fraction ``mask_ratio`` (rho) of the VALID tokens is hidden,
+floor(rho * n_valid) but at least one when the frame has a valid token; invalid tokens are never
+masked, visible or scored. With one token per frame (``global_flow``), the same rule runs over the
+valid frames of each clip instead, since a frame's only token cannot be predicted from itself.
+The encoder sees only the visible valid tokens (and [MAT]). A lightweight decoder (dual-attention
+blocks of width ``decoder_dim``) receives the projected encoder outputs, a learned mask token in
+place of each hidden token, and its own coordinate/temporal embeddings on every token, and
+predicts every patch; the loss scores the masked valid patches only. The decoder always uses both
+attention branches: the ablation switches concern the DAE.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from drp_models.config import DAEConfig
+from drp_models.dae import (
+    CoordinateEmbedding,
+    DualAttentionBlock,
+    DualAttentionEncoder,
+    check_atomic_inputs,
+)
+
+ATOMIC_KEYS = ("atomic_flow", "atomic_coords", "atomic_mask")
+
+
+def atomic_inputs(batch: dict) -> tuple[Tensor, Tensor, Tensor]:
+    """(atomic_flow, atomic_coords, atomic_mask) of a batch; ValueError naming a missing key."""
+    missing = [k for k in ATOMIC_KEYS if k not in batch]
+    if missing:
+        raise ValueError(f"batch lacks {missing}; expected keys {list(ATOMIC_KEYS)}")
+    return batch["atomic_flow"], batch["atomic_coords"], batch["atomic_mask"]
+
+
+def mae_loss(pred: Tensor, target: Tensor, masked: Tensor) -> Tensor:
+    """Eq. 5: mean over the masked valid patches of ||u_hat - u||_2^2.
+
+    pred, target [*lead, *patch]; masked bool [*lead], true for the patches to score (the caller
+    excludes invalid ones). With no scored patch the loss is 0 (still differentiable).
+    """
+    if pred.shape != target.shape:
+        raise ValueError(f"mae_loss: pred {tuple(pred.shape)} != target {tuple(target.shape)}")
+    if tuple(pred.shape[: masked.dim()]) != tuple(masked.shape):
+        raise ValueError(
+            f"mae_loss: masked {tuple(masked.shape)} must match the leading dims of "
+            f"{tuple(pred.shape)}"
+        )
+    sq = (pred.float() - target.float()).pow(2).flatten(masked.dim()).sum(-1)
+    m = masked.to(sq.dtype)
+    return (sq * m).sum() / m.sum().clamp(min=1.0)
+
+
+def random_token_mask(valid: Tensor, ratio: float, generator: torch.Generator | None = None
+                      ) -> Tensor:
+    """Hide floor(ratio * n_valid) (at least 1 if any) of the valid entries along the last axis.
+
+    valid bool [..., N] -> masked bool [..., N] (masked implies valid). Uses ``generator``.
+    """
+    gen_device = generator.device if generator is not None else valid.device
+    noise = torch.rand(valid.shape, generator=generator, device=gen_device).to(valid.device)
+    noise = torch.where(valid, noise, 2.0)  # invalid entries sort last
+    rank = noise.argsort(-1).argsort(-1)
+    n_valid = valid.sum(-1, keepdim=True)
+    n_mask = (n_valid.float() * ratio).floor().long().clamp(min=1)
+    n_mask = torch.where(n_valid > 0, n_mask, 0)
+    return (rank < n_mask) & valid
+
+
+class MotionMAE(nn.Module):
+    """DAE + lightweight MAE decoder; :meth:`loss` is L_MAE (Eq. 5)."""
+
+    def __init__(self, cfg: DAEConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = DualAttentionEncoder(cfg)
+        dd = cfg.decoder_dim
+        self.dec_in = nn.Linear(cfg.dim, dd)
+        self.mask_token = nn.Parameter(torch.randn(dd) * 0.02)
+        self.dec_coord = CoordinateEmbedding(dd, cfg.coord_frequencies)
+        self.dec_temp = nn.Parameter(torch.randn(cfg.max_steps, dd) * 0.02)
+        self.dec_blocks = nn.ModuleList(
+            DualAttentionBlock(dd, cfg.decoder_heads, cfg.mlp_ratio)
+            for _ in range(cfg.decoder_depth)
+        )
+        self.dec_norm = nn.LayerNorm(dd)
+        self.dec_out = nn.Linear(dd, cfg.patch_numel)
+
+    def sample_mask(self, mask: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """Which valid tokens to hide: bool [B, T, K] from atomic_mask [B, T, K]."""
+        valid = mask > 0.5
+        if valid.shape[-1] == 1:  # one token per frame: mask over the frames of each clip
+            return random_token_mask(valid[..., 0], self.cfg.mask_ratio, generator)[..., None]
+        return random_token_mask(valid, self.cfg.mask_ratio, generator)
+
+    def reconstruct(self, flow: Tensor, coords: Tensor, mask: Tensor, masked: Tensor) -> Tensor:
+        """Predicted patches [B, T, K, P, P, 2] (flow / flow_scale units), ``masked`` hidden."""
+        valid = mask > 0.5
+        out = self.encoder(flow, coords, mask, visible=~masked)
+        b, t, k = mask.shape
+        tok = self.dec_in(out.tokens)
+        tok = torch.where(masked[..., None], self.mask_token.to(tok.dtype), tok)
+        safe_coords = torch.where(valid[..., None], coords.to(tok.dtype), 0.0)
+        temp = self.dec_temp[:t][None, :, None]
+        tok = tok + self.dec_coord(safe_coords) + temp
+        mat = self.dec_in(out.mat)[:, :, None] + temp
+        z = torch.cat([mat, tok], 2)
+        key_ok = torch.cat([torch.ones_like(valid[..., :1]), valid], 2)
+        for block in self.dec_blocks:
+            z = block(z, key_ok)
+        pred = self.dec_out(self.dec_norm(z[:, :, 1:]))
+        p = self.cfg.patch_size
+        return pred.reshape(b, t, k, p, p, 2)
+
+    def loss(self, batch: dict, generator: torch.Generator | None = None
+             ) -> tuple[Tensor, dict[str, float]]:
+        """L_MAE (Eq. 5) on a batch with atomic_flow / atomic_coords / atomic_mask [B, T, ...]."""
+        flow, coords, mask = atomic_inputs(batch)
+        check_atomic_inputs(self.cfg, flow, coords, mask)
+        masked = self.sample_mask(mask, generator)
+        pred = self.reconstruct(flow, coords, mask, masked)
+        valid = mask > 0.5
+        target = torch.where(valid[..., None, None, None], flow.float() / self.cfg.flow_scale, 0.0)
+        loss = mae_loss(pred, target, masked)
+        n_valid = valid.sum().item()
+        metrics = {
+            "mae_loss": loss.item(),
+            "mae_masked": float(masked.sum().item()),
+            "mae_mask_frac": float(masked.sum().item()) / max(n_valid, 1),
+        }
+        return loss, metrics
+
+    def aggregate(self, batch: dict) -> Tensor:
+        """a^agg [B, T, dim]: the DAE's [MAT] with every valid token visible (no masking)."""
+        flow, coords, mask = atomic_inputs(batch)
+        return self.encoder(flow, coords, mask).mat

@@ -1,0 +1,175 @@
+"""DAE and MotionMAE: shapes, causality, keypoint symmetry, validity, masking, ablations."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from drp_models.config import DAEConfig, get_preset
+from drp_models.dae import DualAttentionEncoder
+from drp_models.mae import MotionMAE, mae_loss, random_token_mask
+
+SMALL = get_preset("small").dae
+B, T, K, P = 2, 5, SMALL.num_points, SMALL.patch_size
+
+
+def _batch(seed: int = 0, b: int = B, t: int = T, k: int = K) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    mask = (torch.rand(b, t, k, generator=g) > 0.3).float()
+    mask[:, 0] = 0.0  # reset step: no previous frame, no valid atomic action
+    return {
+        "atomic_flow": torch.randn(b, t, k, P, P, 2, generator=g),
+        "atomic_coords": torch.rand(b, t, k, 2, generator=g),
+        "atomic_mask": mask,
+    }
+
+
+def _encoder(cfg: DAEConfig = SMALL) -> DualAttentionEncoder:
+    torch.manual_seed(0)
+    return DualAttentionEncoder(cfg).eval()
+
+
+def _run(enc: DualAttentionEncoder, batch: dict, visible=None):
+    return enc(batch["atomic_flow"], batch["atomic_coords"], batch["atomic_mask"], visible)
+
+
+def test_shapes_small_forward_and_paper_instantiation():
+    out = _run(_encoder(), _batch())
+    assert out.mat.shape == (B, T, SMALL.dim)
+    assert out.tokens.shape == (B, T, K, SMALL.dim)
+    paper = get_preset("paper").dae
+    assert (paper.num_points, paper.patch_size, paper.depth, paper.mask_ratio) == (16, 16, 6, 0.5)
+    mae = MotionMAE(paper)
+    assert len(mae.encoder.blocks) == 6
+    assert mae.encoder.patch_proj.in_features == 16 * 16 * 2
+    assert sum(p.numel() for p in mae.parameters()) > 1_000_000
+
+
+def test_causal_in_time():
+    enc = _encoder()
+    batch = _batch()
+    base = _run(enc, batch)
+    changed = {k: v.clone() for k, v in batch.items()}
+    t = 2
+    changed["atomic_flow"][:, t + 1:] += 5.0
+    changed["atomic_coords"][:, t + 1:] = torch.rand_like(changed["atomic_coords"][:, t + 1:])
+    changed["atomic_mask"][:, t + 1:] = 1.0
+    out = _run(enc, changed)
+    assert torch.allclose(out.mat[:, : t + 1], base.mat[:, : t + 1], atol=1e-5)
+    assert torch.allclose(out.tokens[:, : t + 1], base.tokens[:, : t + 1], atol=1e-5)
+    assert not torch.allclose(out.mat[:, t + 1:], base.mat[:, t + 1:], atol=1e-3)
+
+
+def test_keypoint_permutation_symmetry():
+    enc = _encoder()
+    batch = _batch()
+    perm = torch.randperm(K, generator=torch.Generator().manual_seed(3))
+    permuted = {k: v[:, :, perm] for k, v in batch.items()}
+    base, out = _run(enc, batch), _run(enc, permuted)
+    assert torch.allclose(out.mat, base.mat, atol=1e-5)
+    assert torch.allclose(out.tokens, base.tokens[:, :, perm], atol=1e-5)
+
+
+def test_invalid_and_hidden_tokens_change_nothing():
+    enc = _encoder()
+    batch = _batch()
+    visible = torch.rand(B, T, K, generator=torch.Generator().manual_seed(5)) > 0.4
+    base = _run(enc, batch, visible)
+    hidden = (batch["atomic_mask"] < 0.5) | ~visible
+    changed = {k: v.clone() for k, v in batch.items()}
+    changed["atomic_flow"][hidden] = float("nan")  # garbage where invalid or hidden
+    changed["atomic_coords"][hidden] = 123.0
+    out = _run(enc, changed, visible)
+    assert torch.equal(out.mat, base.mat)
+    assert torch.equal(out.tokens, base.tokens)
+    assert torch.all(out.tokens[hidden] == 0)
+
+
+def test_no_nan_with_all_invalid_frames():
+    torch.manual_seed(0)
+    mae = MotionMAE(SMALL)
+    batch = _batch()
+    batch["atomic_mask"][0] = 0.0  # a whole clip with no valid keypoint
+    batch["atomic_mask"][1, 2] = 0.0  # one empty frame in the other
+    out = _run(mae.encoder, batch)
+    assert torch.isfinite(out.mat).all() and torch.isfinite(out.tokens).all()
+    loss, metrics = mae.loss(batch, torch.Generator().manual_seed(0))
+    loss.backward()
+    assert torch.isfinite(loss)
+    assert all(torch.isfinite(p.grad).all() for p in mae.parameters() if p.grad is not None)
+    empty = {k: torch.zeros_like(v) for k, v in batch.items()}
+    loss, metrics = mae.loss(empty, torch.Generator().manual_seed(0))
+    assert loss.item() == 0.0 and metrics["mae_masked"] == 0.0
+
+
+def test_mae_loss_hand_case():
+    pred = torch.tensor([[[1.0, 2.0], [0.0, 0.0], [3.0, 3.0]]])  # [1, 3 patches, 2]
+    target = torch.tensor([[[0.0, 0.0], [5.0, 5.0], [1.0, 1.0]]])
+    masked = torch.tensor([[True, False, True]])
+    # ||(1,2)||^2 = 5 and ||(2,2)||^2 = 8 over the 2 masked patches
+    assert mae_loss(pred, target, masked).item() == pytest.approx((5.0 + 8.0) / 2)
+    other = target.clone()
+    other[0, 1] = -100.0  # an unmasked patch's target does not count
+    assert mae_loss(pred, other, masked).item() == pytest.approx(6.5)
+    assert mae_loss(pred, target, torch.zeros_like(masked)).item() == 0.0
+    with pytest.raises(ValueError, match="masked"):
+        mae_loss(pred, target, torch.ones(2, 3, dtype=torch.bool))
+
+
+def test_mae_loss_ignores_invalid_patches():
+    torch.manual_seed(0)
+    mae = MotionMAE(SMALL)
+    batch = _batch()
+    loss_a, m = mae.loss(batch, torch.Generator().manual_seed(7))
+    changed = {k: v.clone() for k, v in batch.items()}
+    invalid = batch["atomic_mask"] < 0.5
+    changed["atomic_flow"][invalid] = 50.0
+    loss_b, _ = mae.loss(changed, torch.Generator().manual_seed(7))
+    assert loss_a.item() == loss_b.item()
+    n_valid = int((~invalid).sum())
+    assert 0 < m["mae_masked"] < n_valid
+
+
+def test_random_token_mask_counts():
+    valid = torch.tensor([[True] * 6 + [False] * 2, [True] + [False] * 7, [False] * 8])
+    g = torch.Generator().manual_seed(0)
+    masked = random_token_mask(valid, 0.5, g)
+    assert masked.sum(-1).tolist() == [3, 1, 0]  # floor(rho * n), at least one if any valid
+    assert not (masked & ~valid).any()
+    again = random_token_mask(valid, 0.5, torch.Generator().manual_seed(0))
+    assert torch.equal(masked, again)
+
+
+@pytest.mark.parametrize(
+    "switch",
+    ["use_coord_emb", "use_temp_emb", "use_intra", "use_inter", "global_flow"],
+)
+def test_ablation_switches_build_and_run(switch):
+    value = switch == "global_flow"
+    cfg = dataclasses.replace(SMALL, **{switch: value})
+    torch.manual_seed(0)
+    mae = MotionMAE(cfg)
+    k = cfg.num_points
+    batch = _batch(k=k)
+    loss, _ = mae.loss(batch, torch.Generator().manual_seed(0))
+    loss.backward()
+    assert torch.isfinite(loss)
+    assert mae.aggregate(batch).shape == (B, T, cfg.dim)
+    if switch == "global_flow":
+        assert k == 1
+        with pytest.raises(ValueError, match="global_flow"):
+            mae.aggregate(_batch(k=16))
+
+
+def test_bad_inputs_raise():
+    enc = _encoder()
+    batch = _batch()
+    with pytest.raises(ValueError, match="atomic_flow"):
+        enc(batch["atomic_flow"][..., :8, :, :], batch["atomic_coords"], batch["atomic_mask"])
+    with pytest.raises(ValueError, match="max_steps"):
+        long = _batch(t=SMALL.max_steps + 1, b=1)
+        _run(enc, long)
+    with pytest.raises(ValueError, match="atomic_mask"):
+        MotionMAE(SMALL).aggregate({"atomic_flow": batch["atomic_flow"]})
+    with pytest.raises(ValueError, match="divisible"):
+        DAEConfig(dim=30, heads=4)
