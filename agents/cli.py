@@ -190,8 +190,9 @@ def _eval(args: argparse.Namespace) -> int:
 
             finetuner = Finetuner.load(path, device=args.device)
             policy = finetuner.policy()
-            env_id = args.env or finetuner.env_id
-            label = f"{env_id} {path}"
+            # The run's own evaluation env keeps its settings (e.g. eval_episode_steps).
+            env_id = args.env or finetuner.eval_env
+            label = f"{args.env or finetuner.env_id} {path}"
     except (ValueError, FileNotFoundError) as err:
         return _fail("eval", str(err))
     result = run_episodes(env_id, policy, episodes=args.episodes, seed=args.seed,

@@ -31,9 +31,10 @@ Flow is quantised per patch: ``scale_k = max|u_k| / 127`` and ``q = round(u / sc
 error of any value is at most ``max|u_k| / 254``. Storage is allocated lazily in pages of
 ``page_size`` steps, so a capacity of 1e6 costs memory only as it fills.
 
-``save`` writes one ``.npz`` file (uncompressed by default: sim frames compress only ~2x and zlib
-at that size is slow; pass ``compress=True`` to trade time for disk) and ``load`` restores the
-contents, the write positions and the sampling generator.
+``save`` writes one ``.npz`` file and ``load`` restores the contents, the write positions and the
+sampling generator. Uncompressed by default, for speed. Measured on DRP/Reach-v0 steps (2 loaded
+CPU cores): 20.7 KB a step at 0.19 ms a step uncompressed; ``compress=True`` (zlib): 6.8 KB a step
+at 0.8 ms a step, so a full 1e6 buffer is ~21 GB / ~3 min or ~7 GB / ~13 min.
 """
 
 from __future__ import annotations

@@ -3,10 +3,20 @@
 import argparse
 
 import pytest
+import torch
 
 from agents.cli import build_parser, main, parse_overrides
 from agents.variants import VARIANTS
 from drp_models.runs import RunLogger
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    # Tiny batches: one thread avoids OpenMP spin-waiting on a loaded 2-core machine.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def subcommands(parser: argparse.ArgumentParser) -> set[str]:
@@ -69,3 +79,24 @@ def test_plot_end_to_end(tmp_path, capsys):
     assert out.is_file() and out.stat().st_size > 1000
     assert str(out) in capsys.readouterr().out
     assert main(["plot", str(tmp_path / "runs"), "--out", str(out), "--metric", "x"]) == 2
+
+
+TINY = ["--set", "prefill=20", "--set", "batch_size=2", "--set", "seq_len=8",
+        "--set", "warmup_updates=1", "--set", "episode_steps=30", "--set", "eval_episode_steps=10",
+        "--set", "eval_every=1000000", "--set", "eval_video=false"]
+
+
+def test_finetune_tiny_budget_then_resume(tmp_path, capsys):
+    logdir = tmp_path / "run"
+    argv = ["finetune", "--env", "DRP/Reach-v0", "--variant", "scratch", "--seed", "0",
+            "--logdir", str(logdir), "--eval-episodes", "1", "--quiet", *TINY]
+    assert main([*argv, "--steps", "30"]) == 0
+    out = capsys.readouterr().out
+    assert "score" in out and (logdir / "metrics.jsonl").is_file()
+    assert main([*argv, "--steps", "36"]) == 0  # same logdir: resumes at step 30
+    out = capsys.readouterr().out
+    assert "resuming" in out and "at env step 30" in out
+    assert sorted(p.name for p in (logdir / "checkpoints").glob("step-*.pt"))[-1] == \
+        "step-000000036.pt"
+    assert main(["eval", "--checkpoint", str(logdir), "--episodes", "1"]) == 0
+    assert "score" in capsys.readouterr().out
