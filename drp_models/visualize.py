@@ -1,0 +1,227 @@
+"""The paper's analysis figures from a pre-trained model and a set of clips (Section 12).
+
+- :func:`open_loop_figure`: open-loop video prediction, ground truth against prediction (Fig. 15).
+  The first frames are filtered with the posterior; the prior then rolls forward driven by the
+  a^agg of the clip's own atomic actions.
+- :func:`reconstruction_figure`: posterior image reconstructions against ground truth (Fig. 16).
+- :func:`tsne_figure`: t-SNE of the recomposed motion representations a^agg, one point per clip
+  (a^agg averaged over the clip's steps), coloured by clip label (Fig. 14).
+
+``drp visualize --checkpoint PATH --data CACHE_OR_VIDEOS --out DIR`` writes all three.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from drp_models.dataset import ClipSampler  # noqa: E402
+from drp_models.device import default_device  # noqa: E402
+from drp_models.model import DRPModel  # noqa: E402
+from drp_models.networks import postprocess  # noqa: E402
+
+FRAME_KEYS = ("pixels", "atomic_flow", "atomic_coords", "atomic_mask", "is_first")
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    return {k: batch[k].to(device) for k in FRAME_KEYS}
+
+
+def _agg_or_none(model: DRPModel, batch: dict) -> torch.Tensor | None:
+    return model.aggregate(batch) if model.config.action_source == "mat" else None
+
+
+def _image_grid(rows: Sequence[np.ndarray], row_labels: Sequence[str], out_png: Path, title: str):
+    """Save rows of frames ([T, H, W, 3] uint8 each) as one labelled figure."""
+    t = max(r.shape[0] for r in rows)
+    h, w = rows[0].shape[1:3]
+    fig, axes = plt.subplots(
+        len(rows), 1, figsize=(max(4.0, 0.9 * t), 1.0 * len(rows) + 0.6), squeeze=False
+    )
+    for ax, row, label in zip(axes[:, 0], rows, row_labels, strict=True):
+        pad = np.full((t - row.shape[0], h, w, 3), 255, np.uint8)
+        strip = np.concatenate([pad, row], 0) if pad.shape[0] else row
+        ax.imshow(np.concatenate(list(strip), axis=1))
+        ax.set_yticks([])
+        ax.set_xticks([(i + 0.5) * w for i in range(t)], [str(i) for i in range(t)], fontsize=6)
+        ax.set_ylabel(label, rotation=0, ha="right", va="center", fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return out_png
+
+
+@torch.no_grad()
+def open_loop_figure(
+    model: DRPModel, batch: dict, out_png: str | Path, context_steps: int = 5
+) -> Path:
+    """Fig. 15: for each clip, a ground-truth row and an open-loop prediction row."""
+    model.eval()
+    device = next(model.parameters()).device
+    b = _to_device(batch, device)
+    a_agg = _agg_or_none(model, b)
+    horizon = b["pixels"].shape[1] - context_steps
+    pred = model.dynamics.imagine_open_loop(
+        b["pixels"], a_agg, b["is_first"], context_steps, horizon=horizon
+    )
+    pred_u8 = postprocess(pred).cpu().numpy()
+    truth = b["pixels"].cpu().numpy()
+    rows, labels = [], []
+    for i in range(truth.shape[0]):
+        rows += [truth[i], pred_u8[i]]
+        labels += [f"GT {i}", f"pred {i}"]
+    title = f"open-loop prediction after {context_steps} context frames (Fig. 15)"
+    return _image_grid(rows, labels, Path(out_png), title)
+
+
+@torch.no_grad()
+def reconstruction_figure(model: DRPModel, batch: dict, out_png: str | Path) -> Path:
+    """Fig. 16: posterior reconstructions of each clip under its ground truth."""
+    model.eval()
+    device = next(model.parameters()).device
+    b = _to_device(batch, device)
+    post, _ = model.dynamics.observe(b["pixels"], _agg_or_none(model, b), b["is_first"])
+    recon = model.dynamics.decoder(model.dynamics.rssm.feature(post))
+    recon_u8 = postprocess(recon).cpu().numpy()
+    truth = b["pixels"].cpu().numpy()
+    rows, labels = [], []
+    for i in range(truth.shape[0]):
+        rows += [truth[i], recon_u8[i]]
+        labels += [f"GT {i}", f"recon {i}"]
+    return _image_grid(rows, labels, Path(out_png), "image reconstruction (Fig. 16)")
+
+
+@torch.no_grad()
+def clip_motion_features(
+    model: DRPModel, sampler: ClipSampler, labels: Sequence[str] | None = None,
+    clips_per_label: int = 40, seed: int = 0,
+) -> tuple[np.ndarray, list[str]]:
+    """One a^agg vector per clip (mean over the clip's steps after the first) and its label.
+
+    Clips are windows of ``sampler.seq_len`` frames drawn from the videos of each label
+    (all labels present when ``labels`` is None).
+    """
+    if model.config.action_source != "mat":
+        raise ValueError("the t-SNE of a^agg needs a model with a DAE (action_source='mat')")
+    rng = np.random.default_rng(seed)
+    present = sorted({lab for lab in sampler.labels if lab is not None})
+    wanted = present if labels is None else list(labels)
+    missing = [lab for lab in wanted if lab not in present]
+    if missing or not wanted:
+        raise ValueError(f"labels {missing or wanted} not in the corpus; it has: {present}")
+    device = next(model.parameters()).device
+    t = sampler.seq_len
+    feats, out_labels = [], []
+    for label in wanted:
+        videos = [i for i, lab in enumerate(sampler.labels) if lab == label]
+        for _ in range(clips_per_label):
+            video = sampler.video(int(rng.choice(videos)))
+            start = int(rng.integers(video["pixels"].shape[0] - t + 1))
+            clip = {
+                k: torch.from_numpy(np.array(video[k][start : start + t], np.float32))[None]
+                for k in ("atomic_flow", "atomic_coords", "atomic_mask")
+            }
+            a_agg = model.mae.aggregate({k: v.to(device) for k, v in clip.items()})
+            feats.append(a_agg[0, 1:].mean(0).cpu().numpy())
+            out_labels.append(label)
+    return np.stack(feats), out_labels
+
+
+def tsne_figure(
+    features: np.ndarray, labels: Sequence[str], out_png: str | Path, seed: int = 0
+) -> Path:
+    """Fig. 14: a 2-D t-SNE of per-clip a^agg, coloured by label."""
+    from sklearn.manifold import TSNE
+
+    n = features.shape[0]
+    if n < 4:
+        raise ValueError(f"t-SNE needs at least 4 clips, got {n}")
+    emb = TSNE(2, perplexity=min(30.0, (n - 1) / 3), random_state=seed, init="pca").fit_transform(
+        features
+    )
+    fig, ax = plt.subplots(figsize=(5, 4.5))
+    for label in sorted(set(labels)):
+        sel = np.array([lab == label for lab in labels])
+        ax.scatter(emb[sel, 0], emb[sel, 1], s=12, label=label)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title("t-SNE of recomposed motion representations a^agg (Fig. 14)", fontsize=9)
+    ax.legend(fontsize=6, loc="best", markerscale=1.5)
+    fig.tight_layout()
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return out_png
+
+
+def visualize(
+    checkpoint: str | Path,
+    data: str | Path,
+    out_dir: str | Path,
+    num_clips: int = 4,
+    context_steps: int = 5,
+    labels: Sequence[str] | None = None,
+    clips_per_label: int = 40,
+    seq_len: int = 25,
+    seed: int = 0,
+    device: torch.device | str | None = None,
+) -> dict[str, Path]:
+    """Write ``open_loop.png``, ``reconstruction.png`` and ``tsne.png`` into ``out_dir``."""
+    from drp_models.pretrained import load_pretrained
+
+    device = torch.device(device) if device is not None else default_device()
+    model = load_pretrained(checkpoint, device=device)
+    sampler = ClipSampler.from_data(data, seq_len=seq_len, seed=seed)
+    if sampler.config.tokens_per_frame != model.config.dae.num_points:
+        raise ValueError(
+            f"the clips carry {sampler.config.tokens_per_frame} tokens per frame but the model "
+            f"expects {model.config.dae.num_points}"
+        )
+    batch = sampler.sample(num_clips)
+    out = Path(out_dir)
+    paths = {
+        "open_loop": open_loop_figure(model, batch, out / "open_loop.png", context_steps),
+        "reconstruction": reconstruction_figure(model, batch, out / "reconstruction.png"),
+    }
+    if model.config.action_source == "mat":
+        feats, labs = clip_motion_features(model, sampler, labels, clips_per_label, seed)
+        paths["tsne"] = tsne_figure(feats, labs, out / "tsne.png", seed)
+    return paths
+
+
+def _run(args: argparse.Namespace) -> None:
+    paths = visualize(
+        args.checkpoint, args.data, args.out, num_clips=args.clips,
+        context_steps=args.context, labels=args.labels, clips_per_label=args.clips_per_label,
+        seq_len=args.seq_len, seed=args.seed,
+    )
+    for name, path in paths.items():
+        print(f"{name}: {path}")
+
+
+def add_command(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``drp visualize``."""
+    p = subparsers.add_parser(
+        "visualize", help="write the paper's analysis figures (Figs. 14-16) from a checkpoint"
+    )
+    p.add_argument("--checkpoint", required=True, help="pretrained folder or shipped name")
+    p.add_argument("--data", required=True, help="an extract cache or a folder of videos")
+    p.add_argument("--out", required=True, help="output folder for the PNGs")
+    p.add_argument("--clips", type=int, default=4, help="clips in Figs. 15 and 16")
+    p.add_argument("--context", type=int, default=5, help="context frames before open loop")
+    p.add_argument("--labels", nargs="+", default=None, help="clip labels for the t-SNE")
+    p.add_argument("--clips-per-label", type=int, default=40)
+    p.add_argument("--seq-len", type=int, default=25, help="frames per clip (T)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_run)
