@@ -232,3 +232,38 @@ def test_randomizer_draws_are_independent_per_factor(walker: DMCBackend) -> None
     alone = VisualRandomizer(walker.physics, vary=["body"])
     assert randomizer.apply(4)["body"] == alone.apply(4)["body"]
     assert randomizer.apply(4)["body"] != randomizer.apply(5)["body"]
+
+
+@pytest.mark.parametrize(
+    "domain, task", [("walker", "run"), ("hopper", "stand"), ("cheetah", "run")]
+)
+def test_depth_foreground_equals_the_segmentation_pass(domain: str, task: str) -> None:
+    backend = DMCBackend(domain, task)
+    try:
+        assert backend.foreground_mode == "depth"  # "auto" picks it for these scenes
+        _, mask, _ = backend.reset(3)
+        mismatched = foreground = 0
+        for action in _actions(backend.action_space, 30, seed=2):
+            reference = backend.segmentation_mask()
+            mismatched += int((mask != reference).sum())
+            foreground += int(reference.sum())
+            assert (mask != reference).sum() <= 4  # grazing contacts can flip a pixel or two
+            _, mask, *_ = backend.step(action)
+        assert foreground > 0 and mismatched <= 1e-3 * foreground
+    finally:
+        backend.close()
+
+
+def test_foreground_mode_errors() -> None:
+    with pytest.raises(ValueError, match="foreground must be one of"):
+        DMCBackend("walker", "run", foreground="flow")
+    with pytest.raises(ValueError, match="use 'segmentation'"):
+        DMCBackend("reacher", "easy", foreground="depth")  # its arena has non-plane scenery
+    reacher = DMCBackend("reacher", "easy")
+    try:
+        assert reacher.foreground_mode == "segmentation"
+        _, mask, _ = reacher.reset(0)
+        assert np.isin(reacher.segmentation()[mask], reacher.randomizer.foreground_geoms).all()
+        assert mask.any()
+    finally:
+        reacher.close()

@@ -27,6 +27,8 @@ class DMCRemasteredEnv(DRPEnv):
         action_repeat: simulator steps per agent step (DMCR: 2).
         camera_id: camera to render from (default: the domain's tracking camera).
         sim_steps: simulator steps per episode (DMCR: 1000).
+        foreground: mask source, ``"auto"`` / ``"depth"`` / ``"segmentation"`` (see
+            :class:`~drp_envs.dmc.DMCBackend`).
 
     Raises:
         ValueError: for an unknown domain/task (the message lists the valid ones) or factor.
@@ -45,6 +47,7 @@ class DMCRemasteredEnv(DRPEnv):
         action_repeat: int = DEFAULT_ACTION_REPEAT,
         camera_id: int | None = None,
         sim_steps: int = SIM_STEPS_PER_EPISODE,
+        foreground: str = "auto",
     ) -> None:
         backend = DMCBackend(
             domain,
@@ -55,6 +58,7 @@ class DMCRemasteredEnv(DRPEnv):
             textures_dir=textures_dir,
             camera_id=camera_id,
             sim_steps=sim_steps,
+            foreground=foreground,
         )
         super().__init__(
             backend,

@@ -138,6 +138,7 @@ class SceneParts:
     - target: geoms and sites named or textured ``target*``, and geoms of unactuated trees
       (balls, boxes, finger's spinner).
     - foreground: body and target geoms and target sites (the segmentation mask).
+    - scenery: other static world geoms (rails, arena walls, decorations), never varied.
     """
 
     floor_geoms: tuple[int, ...]
@@ -147,6 +148,7 @@ class SceneParts:
     body_groups: tuple[np.ndarray, ...]
     target_groups: tuple[np.ndarray, ...]
     target_sites: tuple[int, ...]
+    scenery_geoms: tuple[int, ...] = ()
 
     @property
     def body_geoms(self) -> np.ndarray:
@@ -181,7 +183,8 @@ class SceneParts:
                 body.append(g)
             else:
                 target.append(g)
-        floor_mats = sorted({int(model.geom_matid[g]) for g in floor} - {-1})
+        shared = {int(model.geom_matid[g]) for g in scenery + body + target}
+        floor_mats = sorted({int(model.geom_matid[g]) for g in floor} - {-1} - shared)
         floor_tex = sorted(
             t
             for t in _material_textures(model, floor_mats)
@@ -203,6 +206,7 @@ class SceneParts:
             body_groups=tuple(_group_by_material(model, body)),
             target_groups=tuple(_group_by_material(model, target)),
             target_sites=sites,
+            scenery_geoms=tuple(scenery),
         )
 
 
