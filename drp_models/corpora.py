@@ -3,7 +3,8 @@
 Layouts (auto-detected by :func:`discover`, or forced with ``layout=``):
 
 ``"files"``
-    A folder, searched recursively, of video files (mp4/webm/avi/mkv/mov). A video's id is its
+    A folder, searched recursively, of video files (mp4/webm/avi/mkv/mov; hidden files and
+    folders such as temporary files or ``.drp-cache`` are skipped). A video's id is its
     path relative to the folder without the extension. Labels, when a ``labels.json`` mapping
     ``{id: label}`` lies in the folder (as ``drp videos`` writes), come from it.
 ``"ssv2"``
@@ -71,15 +72,24 @@ def load_frames(record: VideoRecord, image_size: int = 64) -> np.ndarray:
     return read_video(path, image_size=image_size)
 
 
+def _hidden(path: Path, root: Path) -> bool:
+    return any(part.startswith(".") for part in path.relative_to(root).parts)
+
+
 def _video_files(root: Path) -> list[Path]:
+    """Video files under ``root``, skipping hidden files and folders (temporary files, caches)."""
     return sorted(
-        p for p in root.rglob("*") if p.suffix.lower() in VIDEO_EXTENSIONS and p.is_file()
+        p
+        for p in root.rglob("*")
+        if p.suffix.lower() in VIDEO_EXTENSIONS and not _hidden(p, root) and p.is_file()
     )
 
 
 def _is_frame_dir(path: Path) -> bool:
-    return path.is_dir() and any(
-        p.suffix.lower() in FRAME_EXTENSIONS for p in path.iterdir() if p.is_file()
+    return (
+        not path.name.startswith(".")
+        and path.is_dir()
+        and any(p.suffix.lower() in FRAME_EXTENSIONS for p in path.iterdir() if p.is_file())
     )
 
 

@@ -1,0 +1,394 @@
+"""The embedded default pre-training corpus: videos rendered from simulators (``drp videos``).
+
+DRP pre-trains on Something-Something-V2 (supplementary 10.1). For a corpus that needs no
+download, this module renders short videos of simulated bodies whose morphologies are NOT the
+evaluation targets: the DMCR tasks (walker, hopper, cheetah) and the six Meta-World tasks
+(dial-turn, drawer-open, lever-pull, button-press-topdown-wall, reach, door-lock) are excluded.
+
+* dm_control sources render through :class:`drp_envs.dmc.DMCBackend` with every DMC Remastered
+  visual factor redrawn per video (``vary="all"``; the manipulator keeps its camera, whose jitter
+  can point it away from the arm) and are driven by exploratory, temporally correlated random
+  actions: an Ornstein-Uhlenbeck process or uniform actions held for k steps.
+* Meta-World sources render through :class:`drp_envs.metaworld.backend.MetaWorldBackend` and are
+  driven by Meta-World's scripted policy of the task plus Ornstein-Uhlenbeck noise, which gives
+  purposeful reaching, grasping and pushing.
+
+Each video starts after a random number of unrecorded steps (so clips show different phases of
+the motion) and is written as ``<source>-<n>.mp4``; ``labels.json`` maps every video id to its
+source (the clip label, e.g. for t-SNE colouring), and ``corpus.json`` records the settings. The
+folder is a corpus of the ``"files"`` layout that ``drp extract`` reads as is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import time
+import warnings
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from drp_models.video_io import write_video
+
+EVALUATION_TARGETS = (  # never rendered into the pre-training corpus
+    "walker",
+    "hopper",
+    "cheetah",
+    "dial-turn-v3",
+    "drawer-open-v3",
+    "lever-pull-v3",
+    "button-press-topdown-wall-v3",
+    "reach-v3",
+    "door-lock-v3",
+)
+OU_THETA = (0.05, 0.3)  # mean-reversion rate of the Ornstein-Uhlenbeck actions, drawn per video
+OU_SIGMA = (0.15, 0.5)  # OU noise scale (action units per step), drawn per video
+HOLD_STEPS = (2, 10)  # steps a held random action lasts, drawn per video
+SCRIPTED_NOISE = (0.05, 0.5)  # OU sigma added to Meta-World's scripted actions, drawn per video
+MIN_FOREGROUND_PIXELS = 4  # a first frame showing less of the agent is redrawn with a new seed
+REDRAWS = 8  # episode seeds tried per video before giving up on visibility
+
+
+@dataclass(frozen=True)
+class Source:
+    """One simulated task that videos are rendered from.
+
+    Attributes:
+        name: label and file-name prefix, e.g. ``"dmc-finger-spin"``.
+        simulator: ``"dmc"`` or ``"metaworld"``.
+        task: the dm_control task (``"spin"``) or the Meta-World task (``"push-v3"``).
+        domain: the dm_control domain (``"finger"``); ``None`` for Meta-World.
+        vary: DMC visual factors redrawn per video (see ``drp_envs.dmc.parse_vary``).
+    """
+
+    name: str
+    simulator: str
+    task: str
+    domain: str | None = None
+    vary: str | tuple[str, ...] = "all"
+
+
+def _dmc(domain: str, task: str, vary: str | tuple[str, ...] = "all") -> Source:
+    return Source(f"dmc-{domain}-{task}".replace("_", "-"), "dmc", task, domain, vary)
+
+
+def _mw(task: str) -> Source:
+    return Source(f"mw-{task.removesuffix('-v3')}", "metaworld", task)
+
+
+_NO_CAMERA = ("background", "floor", "body", "target", "reflectance", "light")
+DEFAULT_SOURCES: tuple[Source, ...] = (
+    _dmc("humanoid", "walk"),
+    _dmc("finger", "spin"),
+    _dmc("reacher", "easy"),
+    _dmc("cartpole", "swingup"),
+    _dmc("acrobot", "swingup"),
+    _dmc("pendulum", "swingup"),
+    _dmc("fish", "swim"),
+    _dmc("swimmer", "swimmer6"),
+    _dmc("ball_in_cup", "catch"),
+    _dmc("manipulator", "bring_ball", vary=_NO_CAMERA),
+    # Meta-World tasks whose reset has no rejection-sampling loop. pick-place, push, basketball
+    # and coffee-push redraw their random vector until object and goal are 0.15 m apart; with
+    # the fixed per-episode vector that MetaWorldBackend installs, a vector failing that test
+    # makes reset() loop forever, so they are left out until the backend resamples it.
+    _mw("window-open-v3"),
+    _mw("faucet-open-v3"),
+    _mw("handle-press-v3"),
+    _mw("plate-slide-v3"),
+    _mw("sweep-v3"),
+    _mw("hammer-v3"),
+    _mw("bin-picking-v3"),
+    _mw("peg-unplug-side-v3"),
+)
+
+
+def source_by_name(name: str) -> Source:
+    """The default source called ``name``."""
+    for source in DEFAULT_SOURCES:
+        if source.name == name:
+            return source
+    raise ValueError(
+        f"unknown source {name!r}; expected one of {[s.name for s in DEFAULT_SOURCES]}"
+    )
+
+
+def _check_sources(sources: Sequence[Source]) -> None:
+    if not sources:
+        raise ValueError("sources must hold at least one Source")
+    names = [s.name for s in sources]
+    if len(set(names)) != len(names):
+        raise ValueError(f"source names must be unique, got {names}")
+    for source in sources:
+        if source.simulator not in ("dmc", "metaworld"):
+            raise ValueError(f"{source.name}: simulator must be 'dmc' or 'metaworld'")
+        if source.domain in EVALUATION_TARGETS or source.task in EVALUATION_TARGETS:
+            raise ValueError(
+                f"{source.name} renders an evaluation target ({source.domain or source.task}); "
+                "the pre-training corpus must not contain the downstream morphologies"
+            )
+
+
+class OrnsteinUhlenbeck:
+    """Temporally correlated noise: ``x <- x + theta (0 - x) + sigma N(0, 1)``, per dimension."""
+
+    def __init__(self, size: int, theta: float, sigma: float, rng: np.random.Generator) -> None:
+        self.theta, self.sigma, self.rng = theta, sigma, rng
+        self.x = np.zeros(size)
+
+    def __call__(self) -> np.ndarray:
+        self.x = self.x - self.theta * self.x + self.sigma * self.rng.standard_normal(self.x.size)
+        return self.x
+
+
+class HeldRandom:
+    """A uniform random action in ``[low, high]``, held for ``hold`` steps at a time."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray, hold: int, rng: np.random.Generator):
+        self.low, self.high, self.hold, self.rng = low, high, hold, rng
+        self.steps, self.action = 0, low
+
+    def __call__(self) -> np.ndarray:
+        if self.steps % self.hold == 0:
+            self.action = self.rng.uniform(self.low, self.high)
+        self.steps += 1
+        return self.action
+
+
+class _Recorder:
+    """Renders the videos of one source: builds its backend once, then one episode per video."""
+
+    def __init__(self, source: Source, image_size: int) -> None:
+        self.source = source
+        if source.simulator == "dmc":
+            from drp_envs.dmc import DMCBackend
+
+            self.backend: Any = DMCBackend(
+                source.domain, source.task, image_size=image_size, action_repeat=2, vary=source.vary
+            )
+            self.scripted = None
+        else:
+            from metaworld.policies import ENV_POLICY_MAP
+
+            from drp_envs.metaworld.backend import MetaWorldBackend
+
+            self.backend = MetaWorldBackend(source.task, image_size=image_size)
+            self.scripted = ENV_POLICY_MAP[source.task]()
+        space = self.backend.action_space
+        self.low, self.high = space.low.astype(np.float64), space.high.astype(np.float64)
+
+    def _reset(self, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+        for _ in range(REDRAWS):
+            frame, foreground, info = self.backend.reset(int(rng.integers(2**31 - 1)))
+            if int(np.count_nonzero(foreground)) >= MIN_FOREGROUND_PIXELS:
+                break
+        return frame, info
+
+    def _policy(self, rng: np.random.Generator):
+        size = self.low.size
+        if self.scripted is not None:
+            noise = OrnsteinUhlenbeck(size, 0.15, rng.uniform(*SCRIPTED_NOISE), rng)
+
+            def act(info: dict) -> np.ndarray:
+                with warnings.catch_warnings():  # "Constant(s) may be too high": clipped below
+                    warnings.simplefilter("ignore", UserWarning)
+                    action = self.scripted.get_action(info["state"])
+                return action + noise()
+
+            return act
+        if rng.random() < 0.5:
+            ou = OrnsteinUhlenbeck(size, rng.uniform(*OU_THETA), rng.uniform(*OU_SIGMA), rng)
+            middle, half = (self.high + self.low) / 2, (self.high - self.low) / 2
+            return lambda info: middle + half * ou()
+        held = HeldRandom(
+            self.low, self.high, int(rng.integers(HOLD_STEPS[0], HOLD_STEPS[1] + 1)), rng
+        )
+        return lambda info: held()
+
+    def episode(self, frames: int, seed: int) -> np.ndarray:
+        """uint8 [<= frames, S, S, 3]: one video (shorter only if the task terminates)."""
+        rng = np.random.default_rng(seed)
+        frame, info = self._reset(rng)
+        act = self._policy(rng)
+        skip = int(rng.integers(0, frames // 2 + 1))  # unrecorded steps before the clip starts
+        recorded: list[np.ndarray] = [] if skip else [frame]
+        step = 0
+        while len(recorded) < frames:
+            action = np.clip(act(info), self.low, self.high).astype(np.float32)
+            frame, _, _, terminated, truncated, info = self.backend.step(action)
+            step += 1
+            if step >= skip:
+                recorded.append(frame)
+            if terminated or truncated:
+                break
+        return np.stack(recorded or [frame])
+
+    def close(self) -> None:
+        self.backend.close()
+
+
+def video_seed(seed: int, source: str, index: int) -> int:
+    """The seed of video ``index`` of ``source``: a fixed function of the three."""
+    digest = hashlib.sha256(f"{seed}:{source}:{index}".encode()).digest()
+    return int.from_bytes(digest[:8], "little")
+
+
+def _render_source(
+    source: Source, out_dir: str, count: int, frames: int, seed: int, image_size: int
+) -> list[tuple[str, str, int]]:
+    """Render ``count`` videos of ``source``: [(video id, file name, frames)]."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    recorder = _Recorder(source, image_size)
+    fps = float(recorder.backend.render_fps)
+    written = []
+    try:
+        for n in range(count):
+            video = recorder.episode(frames, video_seed(seed, source.name, n))
+            video_id = f"{source.name}-{n}"
+            final = Path(out_dir) / f"{video_id}.mp4"
+            tmp = final.with_name(f".{video_id}.tmp.mp4")  # hidden: corpus discovery skips it
+            write_video(tmp, video, fps=fps)
+            os.replace(tmp, final)
+            written.append((video_id, final.name, len(video)))
+    finally:
+        recorder.close()
+    return written
+
+
+def render_corpus(
+    out_dir: str | Path,
+    videos_per_source: int = 4,
+    frames: int = 50,
+    seed: int = 0,
+    image_size: int = 64,
+    sources: Sequence[Source] = DEFAULT_SOURCES,
+    progress: bool = True,
+    workers: int = 1,
+) -> list[Path]:
+    """Render the simulator pre-training corpus into ``out_dir``.
+
+    Args:
+        out_dir: output folder (created); existing videos of the same names are replaced.
+        videos_per_source: videos rendered from each source.
+        frames: frames per video (25 or more to survive the default extraction filter).
+        seed: fixes every episode, look and action sequence.
+        image_size: side of the square frames.
+        sources: which simulated tasks (default :data:`DEFAULT_SOURCES`).
+        progress: tqdm bar over sources and a summary line.
+        workers: processes rendering sources in parallel (1: in this process).
+
+    Returns:
+        the video files, in source order.
+    """
+    sources = tuple(sources)
+    _check_sources(sources)
+    for name, value, low in (
+        ("videos_per_source", videos_per_source, 1),
+        ("frames", frames, 2),
+        ("image_size", image_size, 8),
+        ("workers", workers, 1),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    jobs = [(s, str(out), videos_per_source, frames, seed, image_size) for s in sources]
+    bar = tqdm(total=len(sources), desc="render sources", unit="source", disable=not progress)
+    results: list[list[tuple[str, str, int]]] = []
+    if workers == 1:
+        for job in jobs:
+            results.append(_render_source(*job))
+            bar.update()
+    else:  # spawn: each worker opens its own GL context
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(_render_source, *job) for job in jobs]
+            for future in futures:
+                results.append(future.result())
+                bar.update()
+    bar.close()
+    seconds = time.perf_counter() - start
+
+    labels_path = out / "labels.json"
+    labels = json.loads(labels_path.read_text()) if labels_path.is_file() else {}
+    paths = []
+    for source, written in zip(sources, results, strict=True):
+        for video_id, file_name, _ in written:
+            labels[video_id] = source.name
+            paths.append(out / file_name)
+    labels_path.write_text(json.dumps(dict(sorted(labels.items())), indent=1) + "\n")
+    total_frames = sum(n for written in results for _, _, n in written)
+    settings = {
+        "sources": [asdict(s) for s in sources],
+        "videos_per_source": videos_per_source,
+        "frames": frames,
+        "seed": seed,
+        "image_size": image_size,
+        "videos": len(paths),
+        "total_frames": total_frames,
+        "seconds": round(seconds, 2),
+        "videos_per_second": round(len(paths) / seconds, 3),
+    }
+    (out / "corpus.json").write_text(json.dumps(settings, indent=1) + "\n")
+    if progress:
+        print(
+            f"rendered {len(paths)} videos ({total_frames} frames) from {len(sources)} sources "
+            f"in {seconds:.1f} s: {len(paths) / seconds:.2f} videos/s, "
+            f"{total_frames / seconds:.0f} frames/s -> {out}"
+        )
+    return paths
+
+
+def _run(args: argparse.Namespace) -> int:
+    sources = DEFAULT_SOURCES
+    if args.sources:
+        sources = tuple(source_by_name(name) for name in args.sources.split(","))
+    render_corpus(
+        args.out,
+        videos_per_source=args.per_source,
+        frames=args.frames,
+        seed=args.seed,
+        image_size=args.image_size,
+        sources=sources,
+        progress=not args.quiet,
+        workers=args.workers,
+    )
+    return 0
+
+
+def add_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``drp videos`` on an ``argparse`` subparsers object."""
+    parser = subparsers.add_parser(
+        "videos",
+        help="render the default pre-training video corpus from the simulators",
+        description=(
+            "Render <source>-<n>.mp4 videos of simulated bodies that are not evaluation "
+            "targets (dm_control with randomized visuals and exploratory actions, Meta-World "
+            "with noisy scripted policies) plus labels.json; `drp extract` reads the folder."
+        ),
+    )
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--per-source", type=int, default=4, help="videos per source")
+    parser.add_argument("--frames", type=int, default=50, help="frames per video")
+    parser.add_argument("--seed", type=int, default=0, help="fixes every episode")
+    parser.add_argument("--image-size", type=int, default=64, help="frame side")
+    parser.add_argument("--workers", type=int, default=1, help="parallel render processes")
+    parser.add_argument(
+        "--sources",
+        default="",
+        help="comma-separated source names (default: all of "
+        + ", ".join(s.name for s in DEFAULT_SOURCES)
+        + ")",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(func=_run)
+    return parser
