@@ -403,6 +403,9 @@ def pretrain(cfg: PretrainConfig, logdir: str | Path) -> Path:
             restore_rng_state(mine["rng"])
             masking.set_state(mine["masking"].cpu())
             _load_sampler_state(sampler, mine["sampler"])
+        elif ctx.rank == 0:
+            print(f"resuming a {state['world_size']}-process run on {ctx.world_size}: weights, "
+                  "optimizer and step restored, random streams re-seeded", file=sys.stderr)
     losses = _Losses(model)
     if ctx.enabled:
         losses = DistributedDataParallel(
@@ -414,7 +417,7 @@ def pretrain(cfg: PretrainConfig, logdir: str | Path) -> Path:
     local_batch = cfg.batch_size // ctx.world_size
     bar = tqdm(total=cfg.steps, initial=step, desc="pretrain", unit="step",
                disable=not cfg.progress or ctx.rank != 0)
-    sums: dict[str, float] = {}
+    sums: dict[str, list[float]] = {}  # metric -> [sum, count] since the last log entry
     count, tick = 0, time.perf_counter()
 
     def save(at: int) -> None:
@@ -451,11 +454,12 @@ def pretrain(cfg: PretrainConfig, logdir: str | Path) -> Path:
         step += 1
 
         for k, v in {**metrics, "grad_norm": grad_norm}.items():
-            sums[k] = sums.get(k, 0.0) + float(v)
+            total = sums.setdefault(k, [0.0, 0])
+            total[0], total[1] = total[0] + float(v), total[1] + 1
         count += 1
         if step % cfg.log_every == 0 or step == cfg.steps:
             now = time.perf_counter()
-            means = _mean_over_ranks({k: v / count for k, v in sums.items()}, ctx, device)
+            means = _mean_over_ranks({k: v / n for k, (v, n) in sums.items()}, ctx, device)
             means["clips_per_s"] = count * cfg.batch_size / max(now - tick, 1e-9)
             means["stage_recompose"] = float("recompose" in stages)
             logger.log(step, {f"pretrain/{k}": v for k, v in means.items()})
@@ -528,7 +532,12 @@ def config_from_args(args: argparse.Namespace) -> PretrainConfig:
 
 
 def _run(args: argparse.Namespace) -> int:
-    out = pretrain(config_from_args(args), args.logdir)
+    """``drp pretrain``: bad input (config, data, logdir) is one line on stderr and exit code 2."""
+    try:
+        out = pretrain(config_from_args(args), args.logdir)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"drp pretrain: error: {err}", file=sys.stderr)
+        return 2
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"pre-trained weights: {out}")
     return 0
@@ -575,12 +584,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m drp_models.pretrain",
                                      description=__doc__.split("\n\n")[0])
     _add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return _run(args)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    return _run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

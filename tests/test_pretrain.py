@@ -43,14 +43,11 @@ TINY_ARGS = [
 
 def tiny_model() -> ModelConfig:
     """The small preset shrunk further so that a test step takes milliseconds (TINY_ARGS)."""
-    small = ModelConfig(dae=DAEConfig(dim=64, depth=2, heads=4, decoder_dim=32, decoder_depth=1,
-                                      decoder_heads=2))
     return ModelConfig(
         dae=DAEConfig(num_points=K, patch_size=P, dim=32, depth=1, heads=2, decoder_dim=16,
                       decoder_depth=1, decoder_heads=2),
         rssm=RSSMConfig(deter=32, hidden=32, stoch=4, classes=4),
         image=ImageConfig(cnn_depth=4),
-        action_source=small.action_source,
     )
 
 
@@ -86,6 +83,15 @@ def corpus(tmp_path_factory) -> tuple[Path, Path]:
     extract_corpus(root / "videos", cache, config=AtomicConfig(num_points=K, patch_size=P),
                    min_frames=8, progress=False)
     return root / "videos", cache
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """These models are tiny: one thread is faster than two on a shared two-core machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def _env() -> dict:
@@ -210,6 +216,7 @@ def test_cli_builds_the_config_and_rejects_bad_input(corpus, tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     # the cache holds K=4 tokens of 8 x 8, the default small preset wants 16 of 16 x 16
     with pytest.raises(ValueError, match=r"tokens per frame: cache 4 vs model 16"):
-        pretrain(PretrainConfig(data=str(cache), steps=1, progress=False), tmp_path / "z")
+        pretrain(PretrainConfig(data=str(cache), seq_len=8, steps=1, progress=False),
+                 tmp_path / "z")
     with pytest.raises(ValueError, match="schedule must be one of"):
         PretrainConfig(schedule="alternating")
