@@ -1,0 +1,241 @@
+"""Hyperparameters of DRP fine-tuning (Algorithm 2) in one dataclass.
+
+Every fine-tuning value of the paper's Table 5 is a named field whose default is the paper's
+value for Meta-World; :meth:`FinetuneConfig.for_env` switches to the DMCR values where the table
+differs (prefill, intrinsic weight, batch size) and adds the IPV facts DRP says it follows
+(`paper/notes.md`: KL balance 0.8, free nats 1.0 on DMCR, Adam eps 1e-5, grad clip 100, ...).
+
+Presets (``for_env(env_id, preset)``):
+
+- ``"paper"``: the field defaults (Table 5 + IPV sizes: ASDM RSSM deter 1024, 32 x 32 discrete
+  latents, 4 x 400 ELU actor/critic/reward heads).
+- ``"small"``: runs on two CPU cores. It changes exactly the fields in :data:`SMALL_PRESET`:
+  ASDM RSSM (deter/hidden 200, 16 x 16 latents), adapter width, heads (2 x 200), conv depth 16 of
+  the context encoder/decoder (and of the scratch image encoder), batch 16 and sequence length 32.
+  Everything else (learning rates, horizon, discount, prefill, ...) stays at the paper's value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, fields
+from typing import Any
+
+BENCHMARKS = ("metaworld", "dmcr")
+PRESETS = ("paper", "small")
+
+
+@dataclass
+class FinetuneConfig:
+    """Everything the fine-tuning run needs besides the environment and the pre-trained model.
+
+    Field groups: Table 5 (fine-tuning with MBRL), IPV facts, slow fine-tuning of the pre-trained
+    stack (Eq. 7, 8), ASDM / adapter / context sizes, intrinsic bonus, run bookkeeping.
+    """
+
+    benchmark: str = "metaworld"  # "metaworld" | "dmcr" (set by for_env from the env id)
+
+    # --- Table 5: fine-tuning with MBRL ---------------------------------------------------
+    image_size: int = 64  # observation size 64 x 64 x 3, pixels rescaled to [-0.5, 0.5]
+    seq_len: int = 50  # trajectory segment length T
+    prefill: int = 5000  # random exploration: 5000 env steps Meta-World, 1000 DMCR
+    replay_capacity: int = 1_000_000
+    train_every: int = 5  # training frequency: one update every 5 env steps
+    beta_s: float = 1.0  # action-conditional KL weight
+    beta_r: float = 1.0  # representative reward predictor weight
+    intrinsic_weight: float = 1.0  # lambda: 1.0 Meta-World, 0.1 DMCR
+    horizon: int = 15  # imagination horizon H
+    discount: float = 0.99  # gamma
+    lambda_: float = 0.95  # lambda-target discount
+    entropy: float = 1e-4  # entropy regularisation eta
+    batch_size: int = 50  # 50 Meta-World, 16 DMCR
+    model_lr: float = 3e-4  # world model (Adam)
+    actor_lr: float = 8e-5  # actor (Adam)
+    critic_lr: float = 8e-5  # critic (Adam)
+    eval_episodes: int = 10
+
+    # --- IPV facts (paper/notes.md) ---------------------------------------------------------
+    kl_balance: float = 0.8
+    free_nats: float = 0.0  # 1.0 DMCR, 0 Meta-World
+    adam_eps: float = 1e-5
+    grad_clip: float = 100.0
+    warmup_updates: int = 100
+    eval_every: int = 10_000  # env steps
+    target_update_every: int = 100  # updates between copies of the critic into its target
+    actor_layers: int = 4
+    actor_units: int = 400
+    critic_layers: int = 4
+    critic_units: int = 400
+
+    # --- slow fine-tuning of the pre-trained stack ---------------------------------------
+    dae_lr: float = 1e-4  # Eq. 7: L_MAE^ft on the DAE
+    dynamics_lr: float = 3e-5  # Eq. 8: L_dyn^ft on the latent dynamics model (+ its enc/dec)
+    # a re-initialised latent dynamics model (variant no-dyn) learns at model_lr instead.
+
+    # --- Action-Specific Dynamics Model (Eq. 9) --------------------------------------------
+    deter: int = 1024
+    hidden: int = 1024
+    stoch: int = 32
+    classes: int = 32
+    reward_layers: int = 4
+    reward_units: int = 400
+    cnn_depth: int = 48  # context encoder / decoder (and the scratch image encoder)
+    use_image_embed: bool = False  # DMCR: the ASDM also reads the image embedding
+    adapter_dim: int = 1024  # output width of the Adapter (the ASDM's observation input)
+    adapter_group_dim: int = 64  # width of one stochastic-group token inside the Adapter
+    adapter_heads: int = 4
+    context_drop: float = 0.75  # fraction of context key/value tokens dropped in training
+    context_heads: int = 4
+
+    # --- actor distribution -------------------------------------------------------------------
+    actor_init_std: float = 1.0
+    actor_min_std: float = 0.1
+
+    # --- intrinsic bonus (APV/IPV, agents/intrinsic.py) -------------------------------------
+    intrinsic_proj_dim: int = 128
+    intrinsic_k: int = 16
+    intrinsic_queue: int = 4096
+    intrinsic_avg_window: int = 5
+
+    # --- run bookkeeping ------------------------------------------------------------------------
+    checkpoint_every: int = 10_000  # env steps (and always at the end of train())
+    log_every: int = 1000  # env steps between training-metric log lines
+    eval_video: bool = True  # write an mp4 of the first evaluation episode
+    episode_steps: int | None = None  # override the training env's episode length (None: env's)
+    eval_episode_steps: int | None = None  # override the evaluation episode length
+    amp: bool = True  # bf16 autocast on CUDA (never on CPU)
+
+    def __post_init__(self) -> None:
+        if self.benchmark not in BENCHMARKS:
+            raise ValueError(f"benchmark must be one of {BENCHMARKS}, got {self.benchmark!r}")
+        positive = ("seq_len", "replay_capacity", "train_every", "horizon", "batch_size",
+                    "eval_episodes", "deter", "hidden", "stoch", "classes", "adapter_dim",
+                    "adapter_group_dim", "adapter_heads", "cnn_depth", "actor_layers",
+                    "actor_units", "critic_layers", "critic_units", "reward_units",
+                    "target_update_every", "eval_every", "checkpoint_every", "log_every")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("prefill", "warmup_updates"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.discount <= 1.0 or not 0.0 <= self.lambda_ <= 1.0:
+            raise ValueError(f"discount and lambda_ must be in [0, 1], got {self.discount}, "
+                             f"{self.lambda_}")
+        if not 0.0 <= self.context_drop < 1.0:
+            raise ValueError(f"context_drop must be in [0, 1), got {self.context_drop}")
+        if self.adapter_dim % self.adapter_heads or self.adapter_group_dim % self.adapter_heads:
+            raise ValueError(
+                f"adapter_dim ({self.adapter_dim}) and adapter_group_dim "
+                f"({self.adapter_group_dim}) must be divisible by adapter_heads "
+                f"({self.adapter_heads})"
+            )
+
+    @classmethod
+    def for_env(cls, env_id: str, preset: str = "small", **overrides: Any) -> FinetuneConfig:
+        """The benchmark's Table 5 defaults for ``env_id``, then ``preset``, then ``overrides``.
+
+        Overrides may be strings (as from a command line ``--set key=value``): they are converted
+        to the field's type. An unknown field or preset raises ``ValueError``.
+        """
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")
+        benchmark = benchmark_of(env_id)
+        values: dict[str, Any] = {"benchmark": benchmark, **BENCHMARK_DEFAULTS[benchmark]}
+        if preset == "small":
+            values.update(SMALL_PRESET)
+        values.update(_coerce_overrides(overrides))
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict of every field."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> FinetuneConfig:
+        """Inverse of :meth:`to_dict` (unknown keys raise ``ValueError``)."""
+        return cls(**_coerce_overrides(values))
+
+
+# Values of Table 5 / IPV that differ between the two benchmarks.
+BENCHMARK_DEFAULTS: dict[str, dict[str, Any]] = {
+    "metaworld": {"prefill": 5000, "intrinsic_weight": 1.0, "batch_size": 50, "free_nats": 0.0,
+                  "use_image_embed": False},
+    "dmcr": {"prefill": 1000, "intrinsic_weight": 0.1, "batch_size": 16, "free_nats": 1.0,
+             "use_image_embed": True},
+}
+
+# The only fields the "small" preset changes (on top of the benchmark's defaults).
+SMALL_PRESET: dict[str, Any] = {
+    "deter": 200, "hidden": 200, "stoch": 16, "classes": 16,
+    "actor_layers": 2, "actor_units": 200, "critic_layers": 2, "critic_units": 200,
+    "reward_layers": 2, "reward_units": 200,
+    "cnn_depth": 16, "adapter_dim": 200, "adapter_group_dim": 32, "adapter_heads": 4,
+    "context_heads": 2, "batch_size": 16, "seq_len": 32,
+}
+
+
+def benchmark_of(env_id: str) -> str:
+    """``"metaworld"`` or ``"dmcr"`` for a registered DRP env id (by its entry point).
+
+    Ids that are not DRP environments count as DMCR-like (score = mean return)."""
+    import gymnasium as gym
+
+    import drp_envs  # noqa: F401  (registers the DRP/* ids)
+    from drp_envs.registration import DMCR_TASKS, METAWORLD_TASKS
+
+    if not isinstance(env_id, str):
+        raise ValueError(f"env_id must be a string, got {type(env_id).__name__}")
+    if env_id in METAWORLD_TASKS:
+        return "metaworld"
+    if env_id in DMCR_TASKS:
+        return "dmcr"
+    spec = gym.registry.get(env_id)
+    entry = str(getattr(spec, "entry_point", "")) if spec is not None else ""
+    return "metaworld" if "metaworld" in entry.lower() else "dmcr"
+
+
+def _field_types() -> dict[str, Any]:
+    hints = typing.get_type_hints(FinetuneConfig)
+    return {f.name: hints[f.name] for f in fields(FinetuneConfig)}
+
+
+def _coerce(name: str, kind: Any, value: Any) -> Any:
+    """Convert a string ``value`` to the field type ``kind`` (other values pass through)."""
+    if not isinstance(value, str):
+        return value
+    optional = isinstance(kind, types.UnionType) and type(None) in typing.get_args(kind)
+    if optional:
+        if value.lower() in ("none", "null", ""):
+            return None
+        kind = next(a for a in typing.get_args(kind) if a is not type(None))
+    try:
+        if kind is bool:
+            if value.lower() in ("1", "true", "yes", "on"):
+                return True
+            if value.lower() in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(value)
+        if kind is int:
+            return int(float(value)) if "e" in value.lower() else int(value)
+        if kind is float:
+            return float(value)
+    except ValueError as err:
+        raise ValueError(f"config field {name!r} expects {kind.__name__}, got {value!r}") from err
+    return value
+
+
+def _coerce_overrides(overrides: dict[str, Any]) -> dict[str, Any]:
+    kinds = _field_types()
+    unknown = sorted(set(overrides) - set(kinds))
+    if unknown:
+        raise ValueError(
+            f"unknown FinetuneConfig field(s) {unknown}; valid fields: {sorted(kinds)}"
+        )
+    return {k: _coerce(k, kinds[k], v) for k, v in overrides.items()}
+
+
+__all__ = ["BENCHMARKS", "PRESETS", "SMALL_PRESET", "BENCHMARK_DEFAULTS", "FinetuneConfig",
+           "benchmark_of"]

@@ -1,0 +1,136 @@
+"""IPV context c for the ASDM's decoder p(o_t | s_t, c) (Eq. 9).
+
+A context encoder reads ONE random frame of each training sequence; its feature maps enter the
+image decoder by cross-attention at the 8 x 8 and 16 x 16 stages (query: the decoder's map;
+key/value: the context map of the same resolution; 75% of the key/value tokens dropped while
+training). The dynamics and the policy never see the context: only the decoder does.
+
+Conv shapes: the DreamerV2 widths ``cnn_depth * (1, 2, 4, 8)`` with 4 x 4 kernels and stride 2, as
+in the image encoder, but padded (padding 1) so that a 64 x 64 frame gives exactly 32, 16, 8 and
+4 pixel maps; the decoder mirrors it (Linear -> 4 x 4 -> 8 -> 16 -> 32 -> 64). The cross-attention
+stages are the decoder maps of 8 x 8 and 16 x 16 (for another image size divisible by 16, the
+maps of image/8 and image/4).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from drp_models.networks import preprocess
+
+
+class ContextEncoder(nn.Module):
+    """Conv encoder of the context frame; returns its feature maps, finest first.
+
+    ``forward(pixels [B, H, W, 3] uint8 or float)`` -> list of maps [B, C_i, H_i, W_i] for the
+    stages 32, 16, 8, 4 (at 64 x 64).
+    """
+
+    def __init__(self, image_cfg) -> None:
+        super().__init__()
+        s, d = image_cfg.image_size, image_cfg.cnn_depth
+        if s % 16:
+            raise ValueError(f"ContextEncoder needs an image size divisible by 16, got {s}")
+        self.image_size, self.channels = s, image_cfg.channels
+        widths = [image_cfg.channels, d, 2 * d, 4 * d, 8 * d]
+        self.stages = nn.ModuleList(
+            nn.Sequential(nn.Conv2d(cin, cout, 4, stride=2, padding=1), nn.ELU())
+            for cin, cout in zip(widths[:-1], widths[1:], strict=True)
+        )
+
+    def forward(self, pixels: Tensor) -> list[Tensor]:
+        """Feature maps of the context frame, one per stage."""
+        s = self.image_size
+        if tuple(pixels.shape[-3:]) != (s, s, self.channels) or pixels.dim() != 4:
+            raise ValueError(
+                f"ContextEncoder expects [B, {s}, {s}, {self.channels}], got {tuple(pixels.shape)}"
+            )
+        x = preprocess(pixels) if pixels.dtype == torch.uint8 else pixels.float()
+        x = x.permute(0, 3, 1, 2).contiguous()
+        maps = []
+        for stage in self.stages:
+            x = stage(x)
+            maps.append(x)
+        return maps
+
+
+class CrossAttention(nn.Module):
+    """Decoder map (query) attends to the context map (key/value); residual; drops kv tokens."""
+
+    def __init__(self, channels: int, heads: int, drop: float) -> None:
+        super().__init__()
+        self.drop = drop
+        self.norm_q = nn.LayerNorm(channels)
+        self.norm_kv = nn.LayerNorm(channels)
+        self.attn = nn.MultiheadAttention(channels, heads, batch_first=True)
+
+    def forward(self, x: Tensor, context: Tensor) -> Tensor:
+        """``x`` [N, C, H, W] decoder map; ``context`` [N, C, H', W'] -> [N, C, H, W]."""
+        n, c, h, w = x.shape
+        q = self.norm_q(x.flatten(2).transpose(1, 2))
+        kv = self.norm_kv(context.flatten(2).transpose(1, 2))
+        if self.training and self.drop > 0:
+            tokens = kv.shape[1]
+            keep = max(1, int(round(tokens * (1.0 - self.drop))))
+            idx = torch.rand(n, tokens, device=kv.device).argsort(dim=1)[:, :keep]
+            kv = torch.gather(kv, 1, idx.unsqueeze(-1).expand(-1, -1, c))
+        out = self.attn(q, kv, kv, need_weights=False)[0]
+        return x + out.transpose(1, 2).reshape(n, c, h, w)
+
+
+class ContextDecoder(nn.Module):
+    """p(o_t | s_t, c): image mean from the ASDM feature, with context cross-attention.
+
+    Args:
+        feature_dim: width of the ASDM feature (deter + stoch).
+        image_cfg: ``drp_models.config.ImageConfig`` (image_size, channels, cnn_depth).
+        heads: attention heads (must divide 2 * cnn_depth).
+        context_drop: fraction of context tokens dropped in training (IPV: 0.75).
+    """
+
+    def __init__(self, feature_dim: int, image_cfg, heads: int = 4,
+                 context_drop: float = 0.75) -> None:
+        super().__init__()
+        s, d = image_cfg.image_size, image_cfg.cnn_depth
+        if s % 16:
+            raise ValueError(f"ContextDecoder needs an image size divisible by 16, got {s}")
+        if (2 * d) % heads:
+            raise ValueError(f"heads ({heads}) must divide 2 * cnn_depth ({2 * d})")
+        self.feature_dim, self.image_size, self.channels = feature_dim, s, image_cfg.channels
+        self.depth, self.base = d, s // 16
+        self.linear = nn.Linear(feature_dim, 8 * d * self.base * self.base)
+        widths = [8 * d, 4 * d, 2 * d, d]
+        self.ups = nn.ModuleList(
+            nn.Sequential(nn.ConvTranspose2d(cin, cout, 4, stride=2, padding=1), nn.ELU())
+            for cin, cout in zip(widths[:-1], widths[1:], strict=True)
+        )
+        self.out = nn.ConvTranspose2d(d, image_cfg.channels, 4, stride=2, padding=1)
+        # ups[0] gives image/8 (8 x 8 at 64) with 4d channels, ups[1] image/4 (16 x 16) with 2d.
+        self.cross = nn.ModuleList(
+            [CrossAttention(4 * d, heads, context_drop), CrossAttention(2 * d, heads, context_drop)]
+        )
+
+    def forward(self, feat: Tensor, context_maps: list[Tensor]) -> Tensor:
+        """``feat`` [B, T, F] (or [B, F]); ``context_maps`` from :class:`ContextEncoder` on one
+        frame per batch element -> image mean [B, T, H, W, 3] in the [-0.5, 0.5] scale."""
+        if feat.shape[-1] != self.feature_dim:
+            raise ValueError(
+                f"ContextDecoder expects [..., {self.feature_dim}], got {tuple(feat.shape)}"
+            )
+        squeeze = feat.dim() == 2
+        if squeeze:
+            feat = feat.unsqueeze(1)
+        b, t = feat.shape[:2]
+        # context maps at the 8 x 8 (index 2) and 16 x 16 (index 1) stages, repeated over time
+        ctx = [context_maps[2], context_maps[1]]
+        ctx = [m.unsqueeze(1).expand(-1, t, -1, -1, -1).reshape(b * t, *m.shape[1:]) for m in ctx]
+        x = self.linear(feat.reshape(b * t, -1)).reshape(b * t, 8 * self.depth, self.base,
+                                                         self.base)
+        for i, up in enumerate(self.ups):
+            x = up(x)
+            if i < 2:
+                x = self.cross[i](x, ctx[i])
+        x = self.out(x).permute(0, 2, 3, 1)
+        x = x.reshape(b, t, self.image_size, self.image_size, self.channels)
+        return x[:, 0] if squeeze else x

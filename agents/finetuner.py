@@ -1,0 +1,534 @@
+"""DRP fine-tuning (Algorithm 2): collect with the actor, fine-tune the stack, learn the policy.
+
+``Finetuner.train`` is the loop of Algorithm 2::
+
+    for every env step:
+        z_t ~ q(z_t | z_{t-1}, a^agg_{t-1}, o_t); s_t ~ q(s_t | s_{t-1}, a_{t-1}, z_t)   (line 7)
+        a_t ~ pi(a_t | s_t)            (random actions during the prefill)           (line 8)
+        add {o_t, a_t, r_t} to the replay buffer                                      (line 9)
+        every train_every steps (after prefill and warm-up updates), one update:
+            Deconstruct fine-tuning, L_MAE^ft (Eq. 7)                             (lines 10-12)
+            Recompose fine-tuning, L_dyn^ft (Eq. 8)                               (lines 13-15)
+            Action-Specific Dynamics Model, L_action (Eq. 9)                      (lines 16-18)
+            imagine, lambda-returns, critic, actor (Eq. 10-12)                    (lines 19-23)
+
+Run folder (``logdir``): config.json, metrics.jsonl + TensorBoard (drp_models.runs.RunLogger),
+``videos/eval-<step>.mp4``, ``checkpoints/step-<step>.pt`` (models, optimizers, RNG states,
+counters) beside ``checkpoints/replay-<step>.npz``. ``Finetuner.from_env`` on a logdir that
+holds a checkpoint resumes it: same step counter, same replay; the interrupted episode is not
+continued (a new one starts, marked is_first in the replay).
+
+With ``num_envs > 1`` the steps are collected from ``gymnasium.make_vec(..., "async")``; a
+vector step adds up to ``num_envs`` env steps, so ``train(steps)`` may end up to
+``num_envs - 1`` steps past ``steps``. An env step is an action taken: the reset step of the
+next-step autoreset is stored (is_first) but not counted. The filter state of line 7 is started
+when the prefill ends (the prefill needs no model).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+import drp_envs  # noqa: F401  (registers the DRP/* ids)
+from agents.behavior import ActorCritic
+from agents.config import FinetuneConfig
+from agents.evaluation import run_episodes
+from agents.replay import ReplayBuffer
+from agents.variants import (
+    Variant,
+    check_atomic_shapes,
+    check_observation_space,
+    check_pretrained_config,
+    get_variant,
+)
+from agents.world_model import FilterState, WorldModel
+from drp_models.checkpoint import (
+    capture_rng_state,
+    checkpoint_path,
+    latest_checkpoint,
+    list_checkpoints,
+    load_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+)
+from drp_models.device import default_device
+
+CHECKPOINT_FORMAT = "drp-finetune"
+
+
+def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None,
+             max_episode_steps: int | None = None) -> gym.Env:
+    """``gym.make`` with clear errors for an unknown id or an unsupported keyword argument."""
+    kwargs = dict(env_kwargs or {})
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = int(max_episode_steps)
+    try:
+        return gym.make(env_id, **kwargs)
+    except gym.error.Error as err:
+        raise ValueError(f"cannot make environment {env_id!r}: {err}") from err
+    except TypeError as err:
+        raise ValueError(
+            f"environment {env_id!r} does not accept keyword arguments {sorted(kwargs)}: {err}"
+        ) from err
+
+
+class _Policy:
+    """Actor mode on one environment, with the recurrent filter state inside (``reset()``)."""
+
+    def __init__(self, finetuner: Finetuner, sample: bool = False) -> None:
+        self.ft, self.sample = finetuner, sample
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the episode: the next observation is an episode start."""
+        self.state = self.ft.world_model.initial_filter(1)
+        self.prev_action = torch.zeros(1, self.ft.action_dim)
+        self.first = True
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        batched = {k: np.asarray(v)[None] for k, v in obs.items()}
+        action = self.ft._act(batched, self.state, self.prev_action,
+                              torch.tensor([self.first]), sample=self.sample)
+        self.prev_action = torch.as_tensor(action)
+        self.first = False
+        return action[0]
+
+
+class Finetuner:
+    """The fine-tuning run: env(s), world model, actor-critic, replay, logging, checkpoints.
+
+    Build it with :meth:`from_env` (or :meth:`load`), then call :meth:`train` and
+    :meth:`evaluate`.
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        config: FinetuneConfig,
+        variant: Variant,
+        pretrained_model: torch.nn.Module | None,
+        seed: int = 0,
+        logdir: str | Path | None = None,
+        num_envs: int = 1,
+        device: torch.device | str | None = None,
+        pretrained_source: str | None = None,
+    ) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.env_id, self.config, self.variant = env_id, config, variant
+        self.seed, self.num_envs = int(seed), int(num_envs)
+        self.logdir = Path(logdir) if logdir is not None else None
+        self.device = torch.device(device) if device is not None else default_device()
+        self.pretrained_source = pretrained_source
+        self.env_kwargs = dict(variant.env_kwargs)
+        torch.manual_seed(self.seed)
+        np.random.seed(self.seed)
+        # The evaluation env doubles as the check that the env emits what the variant reads.
+        self.eval_env = make_env(env_id, self.env_kwargs, config.eval_episode_steps)
+        space = self.eval_env.observation_space
+        check_observation_space(variant, space, env_id)
+        if pretrained_model is not None:
+            check_pretrained_config(variant, pretrained_model.config, pretrained_source or "")
+            check_atomic_shapes(pretrained_model.config, space, env_id)
+        action_space = self.eval_env.action_space
+        if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
+            raise ValueError(f"{env_id!r} must have a 1-D Box action space, got {action_space}")
+        self.observation_space, self.action_space = space, action_space
+        self.action_dim = int(action_space.shape[0])
+        if pretrained_model is not None:
+            pretrained_model.to(self.device).train()
+        self.world_model = WorldModel(config, variant, self.action_dim, pretrained_model,
+                                      device=self.device, seed=self.seed)
+        self.behavior = ActorCritic(self.world_model.rssm.feature_dim, self.action_dim,
+                                    config).to(self.device)
+        self.replay = ReplayBuffer(config.replay_capacity, space, self.action_dim,
+                                   seq_len=config.seq_len, seed=self.seed, num_envs=self.num_envs)
+        self.env_steps = 0
+        self.updates = 0
+        self.episodes = 0
+        self.warmed_up = False
+        self._credit = 0  # env steps not yet paid for by an update (train_every)
+        self._action_rng = np.random.default_rng(self.seed)
+        self._venv: gym.vector.VectorEnv | None = None
+        self._logger = None
+        self._last_eval: dict[str, Any] | None = None
+
+    # ---------------------------------------------------------------------------- building
+    @classmethod
+    def from_env(
+        cls,
+        env_id: str,
+        pretrained: str | Path | None = None,
+        variant: str = "drp",
+        preset: str = "small",
+        seed: int = 0,
+        logdir: str | Path | None = None,
+        num_envs: int = 1,
+        device: torch.device | str | None = None,
+        **overrides: Any,
+    ) -> Finetuner:
+        """Build a run for ``env_id``; resume it if ``logdir`` holds a checkpoint.
+
+        Every check (unknown variant, env without the observations the variant reads, a
+        pre-trained folder that is not a DRP checkpoint or does not match the variant) raises
+        ``ValueError`` here, before any training.
+        """
+        v = get_variant(variant)
+        if logdir is not None and latest_checkpoint(logdir) is not None:
+            ft = cls.load(logdir, device=device)
+            if ft.env_id != env_id or ft.variant.name != v.name:
+                raise ValueError(
+                    f"{logdir} holds a run of {ft.env_id!r} / variant {ft.variant.name!r}, not "
+                    f"{env_id!r} / {v.name!r}: use another logdir"
+                )
+            return ft
+        config = FinetuneConfig.for_env(env_id, preset, **overrides)
+        model, source = None, None
+        if v.pretrained:
+            if pretrained is None:
+                raise ValueError(
+                    f"variant {v.name!r} needs a pre-trained DRP model (pretrained=PATH or a "
+                    f"shipped name); variant 'scratch' trains without one"
+                )
+            model, source = load_pretrained_for(v, pretrained, device), str(pretrained)
+        elif pretrained is not None:
+            warnings.warn(f"variant {v.name!r} uses no pre-trained model; ignoring {pretrained}",
+                          stacklevel=2)
+        ft = cls(env_id, config, v, model, seed=seed, logdir=logdir, num_envs=num_envs,
+                 device=device, pretrained_source=source)
+        ft._open_logger(resume_step=None)
+        return ft
+
+    @classmethod
+    def load(cls, path: str | Path, device: torch.device | str | None = None) -> Finetuner:
+        """Rebuild a run from a checkpoint file or from a logdir (its latest checkpoint)."""
+        path = Path(path)
+        logdir = None
+        if path.is_dir():
+            logdir = path
+            found = latest_checkpoint(path)
+            if found is None:
+                raise ValueError(f"{path} holds no checkpoint (expected checkpoints/step-*.pt)")
+            path = found
+        state = load_checkpoint(path, map_location="cpu")
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{path} is not a DRP fine-tuning checkpoint")
+        if logdir is None and path.parent.name == "checkpoints":
+            logdir = path.parent.parent
+        variant = get_variant(state["variant"])
+        config = FinetuneConfig.from_dict(state["config"])
+        model = None
+        if state["model_config"] is not None:
+            from drp_models.config import config_from_dict
+            from drp_models.model import DRPModel
+
+            model = DRPModel(config_from_dict(state["model_config"]))
+        ft = cls(state["env_id"], config, variant, model, seed=state["seed"], logdir=logdir,
+                 num_envs=state["num_envs"], device=device,
+                 pretrained_source=state.get("pretrained_source"))
+        ft._restore(state, path.parent / state["replay_file"])
+        ft._open_logger(resume_step=ft.env_steps)
+        return ft
+
+    def _open_logger(self, resume_step: int | None) -> None:
+        if self.logdir is None:
+            return
+        from drp_models.runs import RunLogger
+
+        self._logger = RunLogger(self.logdir, self.run_config(), resume_step=resume_step)
+
+    def run_config(self) -> dict[str, Any]:
+        """What config.json records about this run."""
+        return {"env_id": self.env_id, "variant": self.variant.name, "seed": self.seed,
+                "num_envs": self.num_envs, "pretrained": self.pretrained_source,
+                "finetune": self.config.to_dict()}
+
+    # ----------------------------------------------------------------------- Algorithm 2
+    def train(self, steps: int, progress: bool = True) -> dict[str, Any]:
+        """Run Algorithm 2 until ``env_steps`` reaches ``steps`` (total, over resumes)."""
+        cfg = self.config
+        venv, obs = self._collector()
+        start_steps, start_time = self.env_steps, time.time()
+        sums: dict[str, float] = defaultdict(float)
+        count = 0
+        bar = tqdm(total=steps, initial=min(self.env_steps, steps), disable=not progress,
+                   desc=f"finetune {self.env_id} [{self.variant.name}]", unit="step")
+        while self.env_steps < steps:
+            prefill = self.env_steps < cfg.prefill
+            if prefill:  # random exploration (Table 5)
+                action = self._action_rng.uniform(self.action_space.low, self.action_space.high,
+                                                  (self.num_envs, self.action_dim))
+                action = action.astype(np.float32)
+            else:
+                # lines 7-8: posterior z_t, s_t and a_t ~ pi(a_t | s_t)
+                if self._filter is None:
+                    self._filter = self.world_model.initial_filter(self.num_envs)
+                    self._first = np.ones(self.num_envs, bool)
+                action = self._act(obs, self._filter, torch.as_tensor(self._prev_action),
+                                   torch.as_tensor(self._first), sample=True)
+            before = self.env_steps
+            obs, n = self._env_step(venv, action)  # line 9 (adds every env's step to the replay)
+            bar.update(n)
+            self._credit += n
+            if self.env_steps >= cfg.prefill and self.replay.num_sequences() > 0:
+                todo = 0
+                if not self.warmed_up:
+                    todo, self.warmed_up, self._credit = cfg.warmup_updates, True, 0
+                todo += self._credit // cfg.train_every
+                self._credit %= cfg.train_every
+                for _ in range(todo):  # lines 10-23
+                    for k, v in self.update().items():
+                        sums[k] += v
+                    count += 1
+            else:
+                self._credit = 0
+            if _crossed(before, self.env_steps, cfg.log_every) and count:
+                fps = (self.env_steps - start_steps) / max(time.time() - start_time, 1e-9)
+                self._log({**{k: v / count for k, v in sums.items()}, "fps": fps,
+                           "updates": self.updates})
+                sums, count = defaultdict(float), 0
+            if _crossed(before, self.env_steps, cfg.eval_every):
+                self._evaluate_and_log()
+            if _crossed(before, self.env_steps, cfg.checkpoint_every) and self.logdir:
+                self.save()
+        bar.close()
+        if self.logdir is not None:
+            self.save()
+        elapsed = max(time.time() - start_time, 1e-9)
+        return {"env_steps": self.env_steps, "updates": self.updates, "episodes": self.episodes,
+                "fps": (self.env_steps - start_steps) / elapsed, "eval": self._last_eval}
+
+    def update(self) -> dict[str, float]:
+        """One update of Algorithm 2 (lines 10-23) on a replay batch."""
+        batch = self.replay.sample(self.config.batch_size)
+        metrics, start = self.world_model.train_step(batch)  # Eq. 7, 8, 9
+        metrics.update(self.behavior.train_step(self.world_model, start))  # Eq. 10-12
+        self.updates += 1
+        return metrics
+
+    # -------------------------------------------------------------------------- collection
+    def _collector(self) -> tuple[gym.vector.VectorEnv, dict[str, np.ndarray]]:
+        if self._venv is None:
+            kwargs = dict(self.env_kwargs)
+            if self.config.episode_steps is not None:
+                kwargs["max_episode_steps"] = self.config.episode_steps
+            if self.num_envs > 1:  # spawn: MuJoCo's GL contexts do not survive a fork
+                self._venv = gym.make_vec(self.env_id, num_envs=self.num_envs,
+                                          vectorization_mode="async",
+                                          vector_kwargs={"context": "spawn"}, **kwargs)
+            else:
+                self._venv = gym.make_vec(self.env_id, num_envs=1, vectorization_mode="sync",
+                                          **kwargs)
+            # a fresh run starts from ``seed``; a resumed one from a seed of its episode count
+            obs, _ = self._venv.reset(seed=self.seed + 10007 * self.episodes)
+            self._obs = obs
+            self._done = np.zeros(self.num_envs, bool)
+            self._ep_return = np.zeros(self.num_envs)
+            self._ep_success = np.zeros(self.num_envs, bool)
+            self._prev_action = np.zeros((self.num_envs, self.action_dim), np.float32)
+            self._first = np.ones(self.num_envs, bool)
+            self._filter = None
+            zeros = np.zeros(self.action_dim, np.float32)
+            for i in range(self.num_envs):
+                self.replay.add(_index(obs, i), zeros, 0.0, True, False, env_index=i)
+        return self._venv, self._obs
+
+    def _env_step(self, venv: gym.vector.VectorEnv, action: np.ndarray
+                  ) -> tuple[dict[str, np.ndarray], int]:
+        """Step every env; store o_t, a_{t-1}, r_t. Next-step autoreset: after an episode ends
+        the following vector step returns the reset observation (its action is ignored, it does
+        not count as an env step). Returns the observations and the env steps taken."""
+        obs, reward, terminated, truncated, info = venv.step(action)
+        first = self._done.copy()
+        zeros = np.zeros(self.action_dim, np.float32)
+        for i in range(self.num_envs):
+            if first[i]:
+                self.replay.add(_index(obs, i), zeros, 0.0, True, False, env_index=i)
+                continue
+            self.replay.add(_index(obs, i), action[i], float(reward[i]), False,
+                            bool(terminated[i]), env_index=i)
+            self._ep_return[i] += float(reward[i])
+            if "success" in info and info.get("_success", np.ones(self.num_envs, bool))[i]:
+                self._ep_success[i] |= float(info["success"][i]) >= 1.0
+        taken = int((~first).sum())
+        self.env_steps += taken
+        done = np.logical_and(np.logical_or(terminated, truncated), ~first)
+        for i in np.flatnonzero(done):
+            self.episodes += 1
+            metrics = {"train/return": float(self._ep_return[i])}
+            if "success" in info:
+                metrics["train/success"] = float(self._ep_success[i])
+            self._log(metrics)
+            self._ep_return[i], self._ep_success[i] = 0.0, False
+        self._done = done
+        self._prev_action = np.where(first[:, None], 0.0, action).astype(np.float32)
+        self._first = first
+        self._obs = obs
+        return obs, taken
+
+    @torch.no_grad()
+    def _act(self, obs: dict[str, np.ndarray], state: FilterState, prev_action: torch.Tensor,
+             is_first: torch.Tensor, sample: bool) -> np.ndarray:
+        """Filter one step (line 7) in place of ``state`` and pick the action (line 8)."""
+        new = self.world_model.filter_step(state, obs, prev_action, is_first)
+        state.z, state.s = new.z, new.s
+        feat = self.world_model.rssm.feature(new.s)
+        actor = self.behavior.actor
+        action = actor(feat).sample() if sample else actor.mode(feat)
+        return action.float().cpu().numpy()
+
+    def policy(self) -> _Policy:
+        """The actor's mode on one env, recurrent state inside; call ``.reset()`` per episode."""
+        return _Policy(self)
+
+    # -------------------------------------------------------------------------- evaluation
+    def evaluate(self, episodes: int = 10, video_path: str | Path | None = None,
+                 seed: int | None = None) -> dict[str, Any]:
+        """Run ``episodes`` episodes with the actor's mode (see agents.evaluation.run_episodes)."""
+        seed = self.seed + 1_000_000 if seed is None else seed
+        self.world_model.eval()
+        self.behavior.eval()
+        try:
+            return run_episodes(self.eval_env, self.policy(), episodes=episodes, seed=seed,
+                                video_path=video_path)
+        finally:
+            self.world_model.train()
+            self.behavior.train()
+
+    def _evaluate_and_log(self) -> None:
+        video = None
+        if self.logdir is not None and self.config.eval_video:
+            video = self.logdir / "videos" / f"eval-{self.env_steps:09d}.mp4"
+        result = self.evaluate(self.config.eval_episodes, video_path=video)
+        self._last_eval = result
+        metrics = {"eval/score": result["score"], "eval/return": float(np.mean(result["returns"]))}
+        if result["success_rate"] is not None:
+            metrics["eval/success_rate"] = result["success_rate"]
+        self._log(metrics)
+
+    def _log(self, metrics: dict[str, float]) -> None:
+        if self._logger is not None:
+            self._logger.log(self.env_steps, metrics)
+
+    # ------------------------------------------------------------------------ checkpoints
+    def save(self, path: str | Path | None = None) -> Path:
+        """Write a checkpoint (models, optimizers, replay, RNG states, counters); returns it.
+
+        Default: ``<logdir>/checkpoints/step-<env_steps>.pt`` with the replay beside it as
+        ``replay-<env_steps>.npz``; older checkpoints beyond the newest two are deleted."""
+        if path is None:
+            if self.logdir is None:
+                raise ValueError("save() needs a path when the Finetuner has no logdir")
+            path = checkpoint_path(self.logdir, self.env_steps)
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        replay_file = f"replay-{self.env_steps:09d}.npz"
+        self.replay.save(path.parent / replay_file)
+        pre = self.world_model.pretrained
+        model_config = None
+        if pre is not None:
+            from drp_models.config import config_to_dict
+
+            model_config = config_to_dict(pre.config)
+        state = {
+            "format": CHECKPOINT_FORMAT,
+            "env_id": self.env_id,
+            "variant": self.variant.name,
+            "config": self.config.to_dict(),
+            "model_config": model_config,
+            "pretrained_source": self.pretrained_source,
+            "seed": self.seed,
+            "num_envs": self.num_envs,
+            "world_model": self.world_model.state_dict_all(),
+            "behavior": self.behavior.state_dict_all(),
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "episodes": self.episodes,
+            "warmed_up": self.warmed_up,
+            "credit": self._credit,
+            "action_rng": self._action_rng.bit_generator.state,
+            "rng": capture_rng_state(),
+            "replay_file": replay_file,
+        }
+        save_checkpoint(path, state)
+        if self.logdir is not None and path.parent == self.logdir / "checkpoints":
+            self._prune(path.parent)
+        return path
+
+    def _prune(self, folder: Path, keep: int = 2) -> None:
+        found = list_checkpoints(self.logdir)
+        kept = found[-keep:]
+        keep_replays = {f"replay-{step:09d}.npz" for step, _ in kept}
+        for _, p in found[:-keep]:
+            p.unlink(missing_ok=True)
+        for p in folder.glob("replay-*.npz"):
+            if p.name not in keep_replays:
+                p.unlink(missing_ok=True)
+
+    def _restore(self, state: dict[str, Any], replay_path: Path) -> None:
+        self.world_model.load_state_dict_all(state["world_model"])
+        self.behavior.load_state_dict_all(state["behavior"])
+        self.replay = ReplayBuffer.load(replay_path)
+        self.env_steps = int(state["env_steps"])
+        self.updates = int(state["updates"])
+        self.episodes = int(state["episodes"])
+        self.warmed_up = bool(state["warmed_up"])
+        self._credit = int(state["credit"])
+        self._action_rng.bit_generator.state = state["action_rng"]
+        restore_rng_state(state["rng"])
+
+    def close(self) -> None:
+        """Close the environments and the run logger."""
+        if self._venv is not None:
+            self._venv.close()
+            self._venv = None
+        self.eval_env.close()
+        if self._logger is not None:
+            self._logger.close()
+            self._logger = None
+
+    def __repr__(self) -> str:
+        return (f"Finetuner(env={self.env_id!r}, variant={self.variant.name!r}, "
+                f"env_steps={self.env_steps}, updates={self.updates})")
+
+
+def load_pretrained_for(variant: Variant, pretrained: str | Path,
+                        device: torch.device | str | None = None) -> torch.nn.Module:
+    """Load a pre-trained DRP bundle after checking that it is one and that it fits ``variant``.
+
+    The config is read and checked first, so a mismatch fails before any weights are loaded."""
+    from drp_models.config import config_from_dict
+    from drp_models.pretrained import load_pretrained, read_pretrained_config
+
+    try:
+        meta = read_pretrained_config(pretrained)
+        model_config = config_from_dict(meta["model"])
+    except (FileNotFoundError, json.JSONDecodeError, TypeError, KeyError) as err:
+        raise ValueError(f"{pretrained} is not a DRP pre-trained checkpoint: {err}") from err
+    except ValueError as err:
+        raise ValueError(f"{pretrained} is not a usable DRP pre-trained checkpoint: {err}"
+                         ) from err
+    check_pretrained_config(variant, model_config, str(pretrained))
+    try:
+        return load_pretrained(pretrained, component="all", device=device or default_device())
+    except (FileNotFoundError, OSError, RuntimeError) as err:
+        raise ValueError(f"{pretrained} is not a DRP pre-trained checkpoint: {err}") from err
+
+
+def _crossed(before: int, after: int, every: int) -> bool:
+    """Whether a multiple of ``every`` lies in (before, after]."""
+    return after // every > before // every
+
+
+def _index(obs: dict[str, np.ndarray], i: int) -> dict[str, np.ndarray]:
+    return {k: v[i] for k, v in obs.items()}

@@ -1,0 +1,337 @@
+"""The fine-tuning world model: the pre-trained stack (Eq. 7, 8) under the ASDM (Eq. 9).
+
+Stack, bottom up (variant ``drp``):
+
+- the pre-trained DAE gives a^agg from the atomic actions; fine-tuned slowly with L_MAE^ft (Eq. 7,
+  learning rate ``dae_lr``);
+- the pre-trained latent dynamics model (RSSM over a^agg, with its image encoder/decoder) gives the
+  posterior z_t; fine-tuned slowly with L_dyn^ft (Eq. 8, ``dynamics_lr``; its KL included, as
+  Eq. 8 has the form of Eq. 6). L_dyn^ft also reaches the DAE through a^agg, so [MAT] learns to
+  recompose the local motions for the downstream agent;
+- the Action-Specific Dynamics Model (ASDM): an RSSM over the real actions whose observation
+  input is Adapter(z_t) (DMCR: concatenated with the pre-trained image embedding), a decoder
+  p(o_t | s_t, c) with the IPV context (agents/context.py) and a reward head p(r_t | s_t);
+  trained with L_action (Eq. 9) at ``model_lr``.
+
+Choices (documented deviations / details the paper leaves open):
+
+- z_t (and the image embedding) enter the ASDM detached: L_action trains the ASDM, Adapter,
+  decoder, context encoder and reward head only; the pre-trained stack moves by Eq. 7 and 8 only.
+- The reward head is a unit-variance Gaussian: -ln p(r | s) = 0.5 (r - r_hat)^2 + const (IPV /
+  DreamerV2). Its target is r_t + lambda * bonus_t, the APV/IPV intrinsic bonus computed on the
+  pre-trained posterior features (agents/intrinsic.py); variants without a pre-trained model
+  (``scratch``) have no bonus.
+- Each part has its own Adam (eps 1e-5) and its own gradient-norm clip (100); one backward pass of
+  L_MAE^ft + L_dyn^ft + L_action, then every optimizer steps (their parameters are disjoint).
+- AMP: bf16 autocast on CUDA, nothing on CPU (drp_models.device.autocast).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from agents.adapter import Adapter, MLPProjection
+from agents.config import FinetuneConfig
+from agents.context import ContextDecoder, ContextEncoder
+from agents.variants import ATOMIC_KEYS, Variant
+from drp_models.config import ImageConfig, RSSMConfig
+from drp_models.device import autocast
+from drp_models.networks import MLP, ConvEncoder, image_nll
+from drp_models.rssm import RSSM, RSSMState
+
+
+@dataclass
+class FilterState:
+    """Recurrent state of the collection filter (Algorithm 2 line 7), per environment.
+
+    z: pre-trained latent state (None for ``scratch``); s: ASDM state; windows: per env, the recent
+    atomic tokens of the current episode (the DAE reads them to give a^agg, causally).
+    """
+
+    z: RSSMState | None
+    s: RSSMState
+    windows: list[deque] | None
+
+
+def _identity_bridge(dim: int) -> nn.Module:
+    bridge = nn.Identity()
+    bridge.out_dim = dim  # type: ignore[attr-defined]
+    return bridge
+
+
+class WorldModel(nn.Module):
+    """Pre-trained DAE + latent dynamics model (slowly fine-tuned) under the ASDM.
+
+    Args:
+        config: the fine-tuning config.
+        variant: which stack to build (agents/variants.py).
+        action_dim: size of the real action.
+        pretrained: the ``DRPModel`` bundle (None for variants without pre-training).
+        image_cfg: image config for the decoder / context encoder (the pre-trained one's by
+            default).
+        device: where everything lives.
+        seed: seeds the MAE masking generator.
+    """
+
+    def __init__(
+        self,
+        config: FinetuneConfig,
+        variant: Variant,
+        action_dim: int,
+        pretrained: nn.Module | None = None,
+        image_cfg: ImageConfig | None = None,
+        device: torch.device | str = "cpu",
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        if variant.pretrained and pretrained is None:
+            raise ValueError(f"variant {variant.name!r} needs a pre-trained DRP model")
+        self.config, self.variant, self.action_dim = config, variant, action_dim
+        self.device = torch.device(device)
+        self.pretrained = pretrained if variant.pretrained else None
+        if image_cfg is None:
+            image_cfg = (pretrained.config.image if self.pretrained is not None
+                         else ImageConfig(cnn_depth=config.cnn_depth))
+        # the ASDM's decoder and context encoder use the fine-tuning preset's conv depth
+        self.image_cfg = ImageConfig(image_size=image_cfg.image_size, channels=image_cfg.channels,
+                                     cnn_depth=config.cnn_depth)
+
+        if self.pretrained is not None:
+            if variant.reinit_dynamics:  # "w/o dyn.": same architecture, fresh weights
+                self.pretrained.dynamics = type(self.pretrained.dynamics)(self.pretrained.config)
+            prssm = self.pretrained.dynamics.rssm
+            z_dim = prssm.feature_dim
+            if variant.adapter == "adapter":
+                self.bridge: nn.Module = Adapter(
+                    prssm.cfg.deter, prssm.cfg.stoch, prssm.cfg.classes, config.adapter_dim,
+                    config.adapter_group_dim, config.adapter_heads)
+            elif variant.adapter == "mlp":
+                self.bridge = MLPProjection(z_dim, config.adapter_dim)
+            else:
+                self.bridge = _identity_bridge(z_dim)
+            embed_dim = self.bridge.out_dim
+            if config.use_image_embed:
+                embed_dim += self.pretrained.dynamics.encoder.embed_dim
+            self.encoder = None
+        else:
+            self.bridge = None
+            self.encoder = ConvEncoder(self.image_cfg)
+            embed_dim = self.encoder.embed_dim
+
+        rssm_cfg = RSSMConfig(deter=config.deter, hidden=config.hidden, stoch=config.stoch,
+                              classes=config.classes, kl_balance=config.kl_balance,
+                              free_nats=config.free_nats)
+        self.rssm = RSSM(rssm_cfg, embed_dim, action_dim)
+        self.context_encoder = ContextEncoder(self.image_cfg)
+        self.decoder = ContextDecoder(self.rssm.feature_dim, self.image_cfg,
+                                      heads=config.context_heads,
+                                      context_drop=config.context_drop)
+        self.reward = MLP(self.rssm.feature_dim, 1, config.reward_units, config.reward_layers)
+
+        self.intrinsic = None
+        if self.pretrained is not None and config.intrinsic_weight > 0:
+            from agents.intrinsic import IntrinsicBonus
+
+            self.intrinsic = IntrinsicBonus(
+                self.pretrained.dynamics.rssm.feature_dim, proj_dim=config.intrinsic_proj_dim,
+                k=config.intrinsic_k, queue_size=config.intrinsic_queue,
+                avg_window=config.intrinsic_avg_window, seed=seed, device=self.device)
+        self.to(self.device)
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(seed)
+        self.optimizers = self._make_optimizers()
+
+    # ------------------------------------------------------------------ parameters / optimizers
+    def asdm_parameters(self) -> list[nn.Parameter]:
+        """Parameters trained by L_action (Eq. 9): ASDM RSSM, bridge, decoder, context, reward."""
+        mods = [self.rssm, self.context_encoder, self.decoder, self.reward]
+        mods += [m for m in (self.bridge, self.encoder) if m is not None]
+        return [p for m in mods for p in m.parameters()]
+
+    def _make_optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        cfg = self.config
+        opts = {"asdm": torch.optim.Adam(self.asdm_parameters(), lr=cfg.model_lr,
+                                         eps=cfg.adam_eps)}
+        if self.pretrained is not None:
+            if self.variant.uses_dae:
+                opts["dae"] = torch.optim.Adam(self.pretrained.mae.parameters(), lr=cfg.dae_lr,
+                                               eps=cfg.adam_eps)
+            dyn_lr = cfg.model_lr if self.variant.reinit_dynamics else cfg.dynamics_lr
+            opts["dynamics"] = torch.optim.Adam(self.pretrained.dynamics.parameters(), lr=dyn_lr,
+                                                eps=cfg.adam_eps)
+        return opts
+
+    # --------------------------------------------------------------------------- the stack
+    def aggregate(self, batch: dict[str, Tensor]) -> Tensor | None:
+        """a^agg [B, T, d] from the pre-trained DAE (None for variants without it)."""
+        if self.pretrained is None or not self.variant.uses_dae:
+            return None
+        return self.pretrained.mae.aggregate(batch)
+
+    def embed(self, pixels: Tensor, z_feat: Tensor | None) -> Tensor:
+        """The ASDM's observation input: Adapter(z_t) [+ image embedding], or the own encoder's
+        embedding (``scratch``). ``z_feat`` enters detached."""
+        if self.pretrained is None:
+            return self.encoder(pixels)
+        x = self.bridge(z_feat.detach())
+        if self.config.use_image_embed:
+            with torch.no_grad():
+                image = self.pretrained.dynamics.encoder(pixels)
+            x = torch.cat([x, image.to(x.dtype)], -1)
+        return x
+
+    def to_torch(self, batch: dict[str, Any]) -> dict[str, Tensor]:
+        """A replay batch (numpy) as tensors on the model's device."""
+        out = {}
+        for key, value in batch.items():
+            t = torch.as_tensor(value)
+            out[key] = t.to(self.device, non_blocking=True)
+        return out
+
+    def train_step(self, batch: dict[str, Any]) -> tuple[dict[str, float], RSSMState]:
+        """One update of Eq. 7, 8 and 9 on a replay batch [B, T, ...].
+
+        Returns the metrics and the ASDM posterior (detached, [B, T]): the start states of
+        imagination."""
+        batch = self.to_torch(batch)
+        cfg = self.config
+        pixels, is_first = batch["pixels"], batch["is_first"]
+        metrics: dict[str, float] = {}
+        losses: list[Tensor] = []
+        with autocast(self.device) if cfg.amp else _null():
+            z_feat = None
+            if self.pretrained is not None:
+                if self.variant.uses_dae:
+                    loss_mae, m = self.pretrained.mae.loss(batch, self.generator)  # Eq. 7
+                    losses.append(loss_mae)
+                    metrics.update({f"dae/{k}": v for k, v in m.items()})
+                    metrics["dae/loss_mae_ft"] = float(loss_mae.detach())
+                a_agg = self.aggregate(batch)
+                dynamics = self.pretrained.dynamics
+                loss_dyn, m, z_post = dynamics.loss(pixels, a_agg, is_first)  # Eq. 8
+                losses.append(loss_dyn)
+                metrics.update({f"dyn/{k}": v for k, v in m.items()})
+                metrics["dyn/loss_dyn_ft"] = float(loss_dyn.detach())
+                z_feat = self.pretrained.dynamics.rssm.feature(z_post).detach()
+            loss_action, m, post = self.action_loss(batch, z_feat)  # Eq. 9
+            losses.append(loss_action)
+            metrics.update(m)
+        total = sum(losses)
+        for opt in self.optimizers.values():
+            opt.zero_grad(set_to_none=True)
+        total.backward()
+        for name, opt in self.optimizers.items():
+            params = [p for g in opt.param_groups for p in g["params"]]
+            norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            metrics[f"grad_norm/{name}"] = float(norm)
+            opt.step()
+        metrics["wm/loss_total"] = float(total.detach())
+        return metrics, post.detach()
+
+    def action_loss(self, batch: dict[str, Tensor], z_feat: Tensor | None
+                    ) -> tuple[Tensor, dict[str, float], RSSMState]:
+        """L_action of Eq. 9: -ln p(o|s,c) - beta_r ln p(r|s) + beta_s KL[q(s|.) || p(s|.)]."""
+        cfg = self.config
+        pixels, action, is_first = batch["pixels"], batch["action"], batch["is_first"]
+        post, prior = self.rssm.observe(self.embed(pixels, z_feat), action, is_first)
+        feat = self.rssm.feature(post)
+        b, t = pixels.shape[:2]
+        pick = torch.randint(0, t, (b,), device=pixels.device)  # one random frame per sequence
+        context = self.context_encoder(pixels[torch.arange(b, device=pixels.device), pick])
+        loss_image = image_nll(self.decoder(feat, context), pixels)
+        target = batch["reward"].float()
+        metrics: dict[str, float] = {}
+        if self.intrinsic is not None and z_feat is not None:
+            bonus = self.intrinsic(z_feat.float()).to(target.device)
+            target = target + cfg.intrinsic_weight * bonus
+            metrics["wm/intrinsic_bonus"] = float(bonus.mean())
+        reward_pred = self.reward(feat).squeeze(-1).float()
+        loss_reward = (0.5 * (reward_pred - target) ** 2).mean()  # unit-variance Gaussian
+        loss_kl, kl = self.rssm.kl_loss(post, prior, cfg.kl_balance, cfg.free_nats)
+        # every term is a per-step mean over [B, T] (Eq. 9's sum over t divided by T)
+        loss = loss_image + cfg.beta_r * loss_reward + cfg.beta_s * loss_kl
+        metrics.update({"wm/loss_image": float(loss_image.detach()),
+                        "wm/loss_reward": float(loss_reward.detach()),
+                        "wm/kl": float(kl.detach()), "wm/loss_action": float(loss.detach())})
+        return loss, metrics, post
+
+    # ---------------------------------------------------------------------- collection filter
+    def initial_filter(self, num_envs: int) -> FilterState:
+        """The filter state before the first observation of ``num_envs`` environments."""
+        z = None
+        if self.pretrained is not None:
+            z = self.pretrained.dynamics.rssm.initial(num_envs)
+        windows = None
+        if self.variant.uses_dae:
+            windows = [deque(maxlen=self.agg_window) for _ in range(num_envs)]
+        return FilterState(z=z, s=self.rssm.initial(num_envs), windows=windows)
+
+    @property
+    def agg_window(self) -> int:
+        """Frames of atomic tokens the DAE reads online: the training sequence length (capped at
+        the DAE's temporal embedding length)."""
+        limit = self.pretrained.config.dae.max_steps if self.pretrained is not None else 1
+        return max(1, min(self.config.seq_len, limit))
+
+    @torch.no_grad()
+    def filter_step(self, state: FilterState, obs: dict[str, Any], prev_action: Tensor,
+                    is_first: Tensor) -> FilterState:
+        """z_t ~ q(z_t | z_{t-1}, a^agg_{t-1}, o_t), s_t ~ q(s_t | s_{t-1}, a_{t-1}, z_t)
+        (Algorithm 2 line 7) for a batch of environments: ``obs`` values [N, ...]."""
+        obs = {k: torch.as_tensor(v).to(self.device) for k, v in obs.items()}
+        pixels = obs["pixels"]
+        n = pixels.shape[0]
+        is_first = is_first.to(self.device).bool()
+        z_feat = None
+        z = state.z
+        if self.pretrained is not None:
+            a_agg = None
+            if state.windows is not None:
+                rows = []
+                for i in range(n):
+                    if bool(is_first[i]):
+                        state.windows[i].clear()
+                    state.windows[i].append({k: obs[k][i] for k in ATOMIC_KEYS})
+                    clip = {k: torch.stack([f[k] for f in state.windows[i]])[None]
+                            for k in ATOMIC_KEYS}
+                    clip["is_first"] = torch.zeros(clip["atomic_mask"].shape[:2], dtype=torch.bool,
+                                                   device=self.device)
+                    clip["is_first"][:, 0] = True
+                    rows.append(self.pretrained.mae.aggregate(clip)[:, -1])
+                a_agg = torch.cat(rows, 0)
+            embed = self.pretrained.dynamics.encoder(pixels)
+            z, _ = self.pretrained.dynamics.rssm.obs_step(z, a_agg, embed, is_first)
+            z_feat = self.pretrained.dynamics.rssm.feature(z)
+        s, _ = self.rssm.obs_step(state.s, prev_action.to(self.device).float(),
+                                  self.embed(pixels, z_feat), is_first)
+        return FilterState(z=z, s=s, windows=state.windows)
+
+    def state_dict_all(self) -> dict[str, Any]:
+        """Weights, optimizer states, the intrinsic bonus and the masking generator."""
+        return {
+            "model": self.state_dict(),
+            "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+            "intrinsic": None if self.intrinsic is None else self.intrinsic.state_dict(),
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict_all(self, state: dict[str, Any]) -> None:
+        """Inverse of :meth:`state_dict_all`."""
+        self.load_state_dict(state["model"])
+        for k, o in self.optimizers.items():
+            o.load_state_dict(state["optimizers"][k])
+        if self.intrinsic is not None and state.get("intrinsic") is not None:
+            self.intrinsic.load_state_dict(state["intrinsic"])
+        self.generator.set_state(state["generator"].cpu() if self.device.type == "cpu"
+                                 else state["generator"])
+
+
+def _null():
+    import contextlib
+
+    return contextlib.nullcontext()

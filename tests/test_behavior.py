@@ -1,0 +1,120 @@
+"""Policy learning: lambda-returns (Eq. 10), actor/critic losses and gradient isolation."""
+
+import numpy as np
+import pytest
+import torch
+
+from agents.behavior import Actor, ActorCritic, lambda_return
+from agents.config import FinetuneConfig
+from agents.variants import get_variant
+from agents.world_model import WorldModel
+
+TINY = dict(deter=16, hidden=16, stoch=4, classes=4, cnn_depth=4, reward_units=16,
+            reward_layers=1, actor_units=16, actor_layers=1, critic_units=16, critic_layers=1,
+            adapter_dim=16, adapter_group_dim=8, adapter_heads=2, context_heads=2, horizon=3,
+            batch_size=2, seq_len=4)
+
+
+def test_lambda_return_hand_computed():
+    reward = torch.tensor([1.0, 2.0, 3.0])
+    next_value = torch.tensor([10.0, 20.0, 30.0])  # v(s_{tau+1})
+    out = lambda_return(reward, next_value, discount=0.5, lambda_=0.5)
+    # V_2 = 3 + .5 * 30 = 18 (last step bootstraps v(s_{t+H+1}))
+    # V_1 = 2 + .5 * (.5 * 20 + .5 * 18) = 11.5 ; V_0 = 1 + .5 * (.5 * 10 + .5 * 11.5) = 6.375
+    torch.testing.assert_close(out, torch.tensor([6.375, 11.5, 18.0]))
+
+
+def test_lambda_return_limits():
+    reward = torch.tensor([[1.0], [2.0], [3.0]])
+    value = torch.tensor([[10.0], [20.0], [30.0]])
+    td = lambda_return(reward, value, 0.5, 0.0)  # lambda = 0: one-step targets
+    torch.testing.assert_close(td, reward + 0.5 * value)
+    mc = lambda_return(reward, value, 0.5, 1.0)  # lambda = 1: discounted sum + final bootstrap
+    torch.testing.assert_close(mc[0], torch.tensor([1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 30]))
+    with pytest.raises(ValueError):
+        lambda_return(reward, value[:2], 0.5, 0.5)
+
+
+def test_actor_samples_in_bounds_with_entropy():
+    torch.manual_seed(0)
+    actor = Actor(8, 3, units=16, layers=1)
+    feat = torch.randn(64, 8)
+    dist = actor(feat)
+    a = dist.rsample()
+    assert a.shape == (64, 3) and a.abs().max() < 1.0
+    assert torch.isfinite(dist.log_prob(a)).all()
+    mode = actor.mode(feat)
+    assert mode.shape == (64, 3) and mode.abs().max() <= 1.0
+
+
+def _scratch_setup(seed=0):
+    torch.manual_seed(seed)
+    cfg = FinetuneConfig.for_env("DRP/Reach-v0", "small", entropy=0.0, **TINY)
+    wm = WorldModel(cfg, get_variant("scratch"), action_dim=2)
+    ac = ActorCritic(wm.rssm.feature_dim, 2, cfg)
+    return cfg, wm, ac
+
+
+def _batch(b=2, t=4, a=2, seed=0):
+    rng = np.random.default_rng(seed)
+    first = np.zeros((b, t), bool)
+    first[:, 0] = True
+    return {"pixels": rng.integers(0, 256, (b, t, 64, 64, 3), dtype=np.uint8),
+            "action": rng.uniform(-1, 1, (b, t, a)).astype(np.float32),
+            "reward": rng.normal(size=(b, t)).astype(np.float32),
+            "is_first": first, "is_terminal": np.zeros((b, t), bool)}
+
+
+def test_actor_gradient_reaches_actor_only_through_dynamics():
+    _, wm, ac = _scratch_setup()
+    start = wm.rssm.initial(6)
+    actor_loss, critic_loss, _ = ac.losses(wm, start)
+    params = list(ac.actor.parameters())
+    actor_loss.backward(inputs=params)
+    # the actor reads detached features, so its gradient (entropy weight 0) can only come
+    # through the action -> transition -> reward / target critic path
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in params)
+    assert sum(float(p.grad.abs().sum()) for p in params) > 0
+    assert all(p.grad is None for p in wm.parameters())
+    assert all(p.grad is None for p in ac.critic.parameters())
+
+
+def test_actor_gradient_is_zero_without_dynamics_dependence():
+    # if neither the transition nor the reward/critic depended on the action, the actor
+    # (with entropy 0) would get no gradient: zero out the action's input weights
+    _, wm, ac = _scratch_setup()
+    with torch.no_grad():
+        first = wm.rssm.img_in[0]
+        first.weight[:, wm.rssm.cfg.stoch_dim:] = 0.0  # action columns of the prior input
+    actor_loss, _, _ = ac.losses(wm, wm.rssm.initial(4))
+    params = list(ac.actor.parameters())
+    actor_loss.backward(inputs=params)
+    assert sum(float(p.grad.abs().sum()) for p in params) == 0.0
+
+
+def test_train_steps_isolate_parameters():
+    _, wm, ac = _scratch_setup()
+    actor_before = [p.detach().clone() for p in ac.actor.parameters()]
+    _, post = wm.train_step(_batch())
+    assert all(torch.equal(a, p) for a, p in zip(actor_before, ac.actor.parameters(),
+                                                 strict=True))
+    wm_before = [p.detach().clone() for p in wm.parameters()]
+    metrics = ac.train_step(wm, post)
+    assert all(torch.equal(a, p) for a, p in zip(wm_before, wm.parameters(), strict=True))
+    assert any(not torch.equal(a, p) for a, p in zip(actor_before, ac.actor.parameters(),
+                                                     strict=True))
+    assert np.isfinite(metrics["behavior/actor_loss"]) and np.isfinite(
+        metrics["behavior/critic_loss"])
+
+
+def test_target_critic_copied_every_n_updates():
+    cfg, wm, ac = _scratch_setup()
+    ac.config.target_update_every = 2
+    start = wm.rssm.initial(4)
+    target0 = [p.clone() for p in ac.target_critic.parameters()]
+    ac.train_step(wm, start)
+    assert all(torch.equal(a, b) for a, b in zip(target0, ac.target_critic.parameters(),
+                                                 strict=True))
+    ac.train_step(wm, start)
+    assert all(torch.equal(a, b) for a, b in zip(ac.critic.parameters(),
+                                                 ac.target_critic.parameters(), strict=True))
