@@ -238,12 +238,17 @@ class ClipSampler:
 
         Args:
             path: a cache folder (with ``meta.json``) or a corpus of videos.
-            cache_dir: where to extract raw videos (default ``<path>/.drp-cache``).
+            cache_dir: where to extract raw videos (default ``<path>/.drp-cache``, or
+                ``.<name>.drp-cache`` beside a single video file; hidden, so corpus discovery
+                skips it).
             config: atomic-action settings for extraction (default :class:`AtomicConfig`).
             Other arguments: as for :class:`ClipSampler` and ``extract_corpus``.
         """
         path = Path(path)
-        cache = path / ".drp-cache" if cache_dir is None else Path(cache_dir)
+        default = (
+            path.with_name(f".{path.name}.drp-cache") if path.is_file() else path / ".drp-cache"
+        )
+        cache = default if cache_dir is None else Path(cache_dir)
         if (path / META_FILE).is_file():
             cache = path
         elif not any(cache.glob(SHARD_GLOB)):

@@ -29,6 +29,11 @@ Records are split deterministically: sorted by id, record ``i`` goes to shard ``
 is written to a temporary file and renamed into place, so a finished shard is complete; it is
 never rebuilt, and a killed run leaves only a temporary file that the next run ignores and
 replaces. A video that cannot be read is skipped and listed in the report, never a crash.
+
+Memory and size: a shard is built in memory, then streamed to disk without being joined. At the
+defaults (K = P = 16, 64 x 64) a frame costs about 28.8 KB (12 KB pixels, 16 KB float16 flow):
+SSV2's 162K videos of ~45 frames are ~210 GB, so choose ``num_shards`` to keep a shard at a
+size that fits in memory (e.g. 200 shards of ~1 GB). Readers memory-map the members.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ import json
 import os
 import time
 import traceback
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -213,37 +219,69 @@ def _tokens(
     frames: np.ndarray, extractor: AtomicActionExtractor, seed: int
 ) -> dict[str, np.ndarray]:
     tokens = extract_clip(frames, foreground=None, seed=seed, extractor=extractor)
-    return {
+    out = {
         "atomic_flow": np.asarray(tokens["atomic_flow"], dtype=np.float16),
         "atomic_coords": np.asarray(tokens["atomic_coords"], dtype=np.float32),
         "atomic_mask": (np.asarray(tokens["atomic_mask"]) > 0.5).astype(np.uint8),
     }
+    config = extractor.config
+    k, p, t = config.tokens_per_frame, config.patch_size, len(frames)
+    expected = {"atomic_flow": (t, k, p, p, 2), "atomic_coords": (t, k, 2), "atomic_mask": (t, k)}
+    for key, shape in expected.items():
+        if out[key].shape != shape:
+            raise ValueError(f"extract_clip gave {key} of shape {out[key].shape}, expected {shape}")
+    return out
+
+
+FRAME_DTYPES = {
+    "pixels": np.uint8,
+    "atomic_flow": np.float16,
+    "atomic_coords": np.float32,
+    "atomic_mask": np.uint8,
+}
+
+
+def _write_member(archive: zipfile.ZipFile, name: str, parts: list[np.ndarray], shape, dtype):
+    """Stream ``parts`` (concatenated on axis 0) into ``name.npy`` without joining them."""
+    header = {
+        "descr": np.lib.format.dtype_to_descr(np.dtype(dtype)),
+        "fortran_order": False,
+        "shape": tuple(shape),
+    }
+    with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+        np.lib.format.write_array_header_1_0(member, header)
+        for part in parts:
+            member.write(np.ascontiguousarray(part, dtype=dtype).tobytes())
 
 
 def _save_shard(path: Path, videos: list[dict], config: AtomicConfig) -> int:
+    """Write the shard atomically: an uncompressed npz whose members can be memory-mapped."""
     k, p, s = config.tokens_per_frame, config.patch_size, config.image_size
-    empty = {
-        "pixels": np.zeros((0, s, s, 3), np.uint8),
-        "atomic_flow": np.zeros((0, k, p, p, 2), np.float16),
-        "atomic_coords": np.zeros((0, k, 2), np.float32),
-        "atomic_mask": np.zeros((0, k), np.uint8),
-    }
-    arrays = {
-        key: np.concatenate([v[key] for v in videos]) if videos else value
-        for key, value in empty.items()
+    frame_shapes = {
+        "pixels": (s, s, 3),
+        "atomic_flow": (k, p, p, 2),
+        "atomic_coords": (k, 2),
+        "atomic_mask": (k,),
     }
     lengths = np.array([len(v["pixels"]) for v in videos], dtype=np.int64)
-    arrays["lengths"] = lengths
-    arrays["offsets"] = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-    arrays["ids"] = np.array([v["id"] for v in videos], dtype=str)
-    arrays["labels"] = np.array([v["label"] or "" for v in videos], dtype=str)
+    total = int(lengths.sum())
+    small = {
+        "lengths": lengths,
+        "offsets": (np.cumsum(lengths) - lengths).astype(np.int64),
+        "ids": np.array([v["id"] for v in videos], dtype=str),
+        "labels": np.array([v["label"] or "" for v in videos], dtype=str),
+    }
 
     def write(tmp: Path) -> None:
-        with open(tmp, "wb") as handle:  # uncompressed: members can be memory-mapped
-            np.savez(handle, **arrays)
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for key, frame_shape in frame_shapes.items():
+                parts = [v[key] for v in videos]
+                _write_member(zf, key, parts, (total, *frame_shape), FRAME_DTYPES[key])
+            for key, array in small.items():
+                _write_member(zf, key, [array], array.shape, array.dtype)
 
     _write_atomic(path, write)
-    return int(lengths.sum())
+    return total
 
 
 def extract_corpus(

@@ -11,7 +11,7 @@ evaluation targets: the DMCR tasks (walker, hopper, cheetah) and the six Meta-Wo
   actions: an Ornstein-Uhlenbeck process or uniform actions held for k steps.
 * Meta-World sources render through :class:`drp_envs.metaworld.backend.MetaWorldBackend` and are
   driven by Meta-World's scripted policy of the task plus Ornstein-Uhlenbeck noise, which gives
-  purposeful reaching, grasping and pushing.
+  purposeful reaching, grasping and pushing; every 3rd step is recorded (80 Hz -> 26.7 fps).
 
 Each video starts after a random number of unrecorded steps (so clips show different phases of
 the motion) and is written as ``<source>-<n>.mp4``; ``labels.json`` maps every video id to its
@@ -68,6 +68,9 @@ class Source:
         task: the dm_control task (``"spin"``) or the Meta-World task (``"push-v3"``).
         domain: the dm_control domain (``"finger"``); ``None`` for Meta-World.
         vary: DMC visual factors redrawn per video (see ``drp_envs.dmc.parse_vary``).
+        frame_stride: agent steps per recorded frame (Meta-World runs at 80 Hz with no action
+            repeat; recording every 3rd step gives motions large enough for the flow-based
+            foreground of the extractor).
     """
 
     name: str
@@ -75,6 +78,7 @@ class Source:
     task: str
     domain: str | None = None
     vary: str | tuple[str, ...] = "all"
+    frame_stride: int = 1
 
 
 def _dmc(domain: str, task: str, vary: str | tuple[str, ...] = "all") -> Source:
@@ -82,7 +86,7 @@ def _dmc(domain: str, task: str, vary: str | tuple[str, ...] = "all") -> Source:
 
 
 def _mw(task: str) -> Source:
-    return Source(f"mw-{task.removesuffix('-v3')}", "metaworld", task)
+    return Source(f"mw-{task.removesuffix('-v3')}", "metaworld", task, frame_stride=3)
 
 
 _NO_CAMERA = ("background", "floor", "body", "target", "reflectance", "light")
@@ -131,6 +135,8 @@ def _check_sources(sources: Sequence[Source]) -> None:
     for source in sources:
         if source.simulator not in ("dmc", "metaworld"):
             raise ValueError(f"{source.name}: simulator must be 'dmc' or 'metaworld'")
+        if not isinstance(source.frame_stride, int) or source.frame_stride < 1:
+            raise ValueError(f"{source.name}: frame_stride must be an int >= 1")
         if source.domain in EVALUATION_TARGETS or source.task in EVALUATION_TARGETS:
             raise ValueError(
                 f"{source.name} renders an evaluation target ({source.domain or source.task}); "
@@ -219,14 +225,15 @@ class _Recorder:
         rng = np.random.default_rng(seed)
         frame, info = self._reset(rng)
         act = self._policy(rng)
-        skip = int(rng.integers(0, frames // 2 + 1))  # unrecorded steps before the clip starts
+        stride = self.source.frame_stride
+        skip = stride * int(rng.integers(0, frames // 2 + 1))  # unrecorded steps at the start
         recorded: list[np.ndarray] = [] if skip else [frame]
         step = 0
         while len(recorded) < frames:
             action = np.clip(act(info), self.low, self.high).astype(np.float32)
             frame, _, _, terminated, truncated, info = self.backend.step(action)
             step += 1
-            if step >= skip:
+            if step >= skip and (step - skip) % stride == 0:
                 recorded.append(frame)
             if terminated or truncated:
                 break
@@ -248,7 +255,7 @@ def _render_source(
     """Render ``count`` videos of ``source``: [(video id, file name, frames)]."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     recorder = _Recorder(source, image_size)
-    fps = float(recorder.backend.render_fps)
+    fps = float(recorder.backend.render_fps) / source.frame_stride
     written = []
     try:
         for n in range(count):
