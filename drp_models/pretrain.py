@@ -330,7 +330,9 @@ def plot_losses(logdir: str | Path, out: str | Path | None = None) -> Path | Non
     import matplotlib.pyplot as plt
 
     entries = read_metrics(logdir)
-    names = sorted({k for e in entries for k in e if "loss" in k})
+    first = ("pretrain/mae_loss", "pretrain/dyn_loss")  # L_MAE (Eq. 5), L_dyn (Eq. 6) on top
+    names = sorted({k for e in entries for k in e if "loss" in k},
+                   key=lambda k: (first.index(k) if k in first else len(first), k))
     out = Path(out) if out is not None else Path(logdir) / "losses.png"
     fig, axes = plt.subplots(len(names) or 1, 1, figsize=(7, 2.4 * max(len(names), 1)),
                              squeeze=False)
