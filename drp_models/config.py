@@ -10,8 +10,9 @@ Every model hyperparameter of Table 5 (supplementary) and of the IPV setup DRP f
   (DreamerV1/V2 small-world-model sizes); conv depth 16 (widths 16-32-64-128). K, P, rho and the
   image size stay at the paper values so that the same atomic-action data feeds both presets.
 
-The pre-training optimisation settings of Table 5 live in :class:`PretrainConfig`, kept apart from
-:class:`ModelConfig` so that a weights file's config describes the network only.
+The pre-training optimisation settings of Table 5 (T=25, batch 16, Adam lr 3e-4, 6e5 iterations)
+live in ``drp_models.pretrain.PretrainConfig``, so that a weights file's config describes the
+network only.
 """
 
 from __future__ import annotations
@@ -157,18 +158,6 @@ class ModelConfig:
     def action_dim(self) -> int:
         """Width of the RSSM action input: the DAE width for "mat", 0 for action-free."""
         return self.dae.dim if self.action_source == "mat" else 0
-
-
-@dataclass
-class PretrainConfig:
-    """Pre-training optimisation settings of Table 5 and the IPV setup (not part of the model)."""
-
-    segment_length: int = 25  # video segment length T (Table 5)
-    batch_size: int = 16  # Table 5
-    learning_rate: float = 3e-4  # Adam (Table 5)
-    adam_eps: float = 1e-5  # IPV / DreamerV2
-    grad_clip: float = 100.0  # IPV / DreamerV2
-    iterations: int = 600_000  # Table 5
 
 
 def _small() -> ModelConfig:
