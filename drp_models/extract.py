@@ -43,6 +43,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import sys
 import time
 import traceback
 import zipfile
@@ -318,11 +319,11 @@ def extract_corpus(
     if not isinstance(min_frames, int) or min_frames < 1:
         raise ValueError(f"min_frames must be an int >= 1, got {min_frames!r}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    _check_meta(out, _meta(config, min_frames, seed))
+    meta = _meta(config, min_frames, seed)
     path = out / shard_name(shard, num_shards)
     report = ExtractReport(shard_path=path, shard=shard, num_shards=num_shards)
     if path.exists():
+        _check_meta(out, meta)
         report.rebuilt = False
         if report.report_path.exists():
             stored = json.loads(report.report_path.read_text())
@@ -332,12 +333,14 @@ def extract_corpus(
             print(report.summary())
         return report
 
-    _remove_stale_tmp(path)
     if isinstance(data, str | Path):
-        records = discover(data, layout=layout)
+        records = discover(data, layout=layout)  # bad input fails before anything is written
     else:
         records = list(data)
     mine = split_records(records, shard, num_shards)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_meta(out, meta)
+    _remove_stale_tmp(path)
     start = time.perf_counter()
     videos: list[dict] = []
     extractor = AtomicActionExtractor(config)  # one for all videos: reset() restarts it
@@ -372,23 +375,28 @@ def extract_corpus(
 
 
 def _run(args: argparse.Namespace) -> int:
-    config = AtomicConfig(
-        num_points=args.num_points,
-        patch_size=args.patch_size,
-        image_size=args.image_size,
-        mode=args.mode,
-    )
-    report = extract_corpus(
-        args.data,
-        args.out,
-        shard=args.shard,
-        num_shards=args.num_shards,
-        config=config,
-        min_frames=args.min_frames,
-        seed=args.seed,
-        progress=not args.quiet,
-        layout=args.layout,
-    )
+    """``drp extract``: 0 on success, 1 if every video of the shard failed, 2 on bad input."""
+    try:
+        config = AtomicConfig(
+            num_points=args.num_points,
+            patch_size=args.patch_size,
+            image_size=args.image_size,
+            mode=args.mode,
+        )
+        report = extract_corpus(
+            args.data,
+            args.out,
+            shard=args.shard,
+            num_shards=args.num_shards,
+            config=config,
+            min_frames=args.min_frames,
+            seed=args.seed,
+            progress=not args.quiet,
+            layout=args.layout,
+        )
+    except ValueError as err:
+        print(f"drp extract: error: {err}", file=sys.stderr)
+        return 2
     return 0 if report.ok or not report.skipped else 1
 
 

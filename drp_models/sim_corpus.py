@@ -25,6 +25,7 @@ import argparse
 import hashlib
 import json
 import os
+import sys
 import time
 import warnings
 from collections.abc import Sequence
@@ -356,19 +357,24 @@ def render_corpus(
 
 
 def _run(args: argparse.Namespace) -> int:
-    sources = DEFAULT_SOURCES
-    if args.sources:
-        sources = tuple(source_by_name(name) for name in args.sources.split(","))
-    render_corpus(
-        args.out,
-        videos_per_source=args.per_source,
-        frames=args.frames,
-        seed=args.seed,
-        image_size=args.image_size,
-        sources=sources,
-        progress=not args.quiet,
-        workers=args.workers,
-    )
+    """``drp videos``: 0 on success, 2 on bad input."""
+    try:
+        sources = DEFAULT_SOURCES
+        if args.sources:
+            sources = tuple(source_by_name(name) for name in args.sources.split(","))
+        render_corpus(
+            args.out,
+            videos_per_source=args.per_source,
+            frames=args.frames,
+            seed=args.seed,
+            image_size=args.image_size,
+            sources=sources,
+            progress=not args.quiet,
+            workers=args.workers,
+        )
+    except ValueError as err:
+        print(f"drp videos: error: {err}", file=sys.stderr)
+        return 2
     return 0
 
 

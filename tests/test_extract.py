@@ -156,3 +156,13 @@ def test_extract_command_line(corpus, tmp_path, capsys):
     with np.load(out / shard_name(1, 2)) as shard:
         assert shard["atomic_flow"].shape == (30 + 34, 1, 8, 8, 2)  # global mode: one token a frame
     assert "already built" not in capsys.readouterr().out
+
+
+def test_extract_command_line_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
+    parser = argparse.ArgumentParser(prog="drp")
+    add_command(parser.add_subparsers(dest="command", required=True))
+    out = tmp_path / "cache"
+    args = parser.parse_args(["extract", "--data", str(tmp_path / "absent"), "--out", str(out)])
+    assert args.func(args) == 2
+    assert "not found" in capsys.readouterr().err
+    assert not out.exists()
