@@ -178,6 +178,24 @@ class ClipSampler:
         """Videos long enough to be drawn."""
         return len(self.ids)
 
+    def state_dict(self) -> dict:
+        """The sampling stream's state, for resuming a run where it stopped."""
+        return {
+            "bit_generator": self._rng.bit_generator.state,
+            "seq_len": self.seq_len,
+            "num_videos": self.num_videos,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue the stream saved by :meth:`state_dict` (on the same cache and seq_len)."""
+        found = (state.get("seq_len"), state.get("num_videos"))
+        if found != (self.seq_len, self.num_videos):
+            raise ValueError(
+                f"sampler state is for (seq_len, num_videos) = {found}, this sampler has "
+                f"{(self.seq_len, self.num_videos)}"
+            )
+        self._rng.bit_generator.state = state["bit_generator"]
+
     def video(self, index: int) -> dict[str, np.ndarray]:
         """All frames and tokens of video ``index`` (numpy, as stored)."""
         shard, offset, length = self._index[index]

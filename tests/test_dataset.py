@@ -152,3 +152,17 @@ def test_missing_shards_give_a_clear_error(cache, tmp_path):
     (tmp_path / "meta.json").write_text((cache / "meta.json").read_text())
     with pytest.raises(ValueError, match="no shards"):
         ClipSampler(tmp_path)
+
+
+def test_state_dict_resumes_the_stream(cache):
+    sampler = ClipSampler(cache, seq_len=SEQ, seed=5)
+    sampler.sample(3)
+    state = sampler.state_dict()
+    expected = sampler.sample(4)
+    resumed = ClipSampler(cache, seq_len=SEQ, seed=99)
+    resumed.load_state_dict(state)
+    got = resumed.sample(4)
+    assert torch.equal(got["video_index"], expected["video_index"])
+    assert torch.equal(got["start"], expected["start"])
+    with pytest.raises(ValueError, match="seq_len"):
+        ClipSampler(cache, seq_len=SEQ - 1).load_state_dict(state)
