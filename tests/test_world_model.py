@@ -1,0 +1,140 @@
+"""Adapter, IPV context decoder and the fine-tuning world model (Eq. 7-9)."""
+
+import numpy as np
+import pytest
+import torch
+
+from agents.adapter import Adapter, MLPProjection
+from agents.config import FinetuneConfig
+from agents.context import ContextDecoder, ContextEncoder
+from agents.variants import get_variant
+from agents.world_model import WorldModel
+from drp_models.config import ImageConfig, get_preset
+from drp_models.model import DRPModel
+
+torch.set_num_threads(1)  # small ops on a shared 2-core machine: one thread is much faster
+
+TINY = dict(deter=16, hidden=16, stoch=4, classes=4, cnn_depth=4, reward_units=16,
+            reward_layers=1, actor_units=16, actor_layers=1, critic_units=16, critic_layers=1,
+            adapter_dim=16, adapter_group_dim=8, adapter_heads=2, context_heads=2, horizon=3,
+            batch_size=2, seq_len=4)
+
+
+def make_batch(b=2, t=4, a=4, k=16, p=16, seed=0):
+    rng = np.random.default_rng(seed)
+    first = np.zeros((b, t), bool)
+    first[:, 0] = True
+    mask = np.ones((b, t, k), np.float32)
+    mask[:, 0] = 0.0  # reset step: no previous frame
+    return {"pixels": rng.integers(0, 256, (b, t, 64, 64, 3), dtype=np.uint8),
+            "atomic_flow": rng.normal(size=(b, t, k, p, p, 2)).astype(np.float32),
+            "atomic_coords": rng.uniform(size=(b, t, k, 2)).astype(np.float32),
+            "atomic_mask": mask,
+            "action": rng.uniform(-1, 1, (b, t, a)).astype(np.float32),
+            "reward": rng.normal(size=(b, t)).astype(np.float32),
+            "is_first": first, "is_terminal": np.zeros((b, t), bool)}
+
+
+def test_adapter_shapes_and_all_paths_trainable():
+    torch.manual_seed(0)
+    adapter = Adapter(deter=12, stoch=4, classes=5, out_dim=10, group_dim=8, heads=2)
+    z = torch.nn.functional.one_hot(torch.randint(0, 5, (3, 7, 4)), 5).float().flatten(-2)
+    feat = torch.cat([torch.randn(3, 7, 12), z], -1)
+    out = adapter(feat)
+    assert out.shape == (3, 7, 10) and torch.isfinite(out).all()
+    out.square().sum().backward()
+    assert all(p.grad is not None for p in adapter.parameters())
+    # the structured path (group tokens, attention, FiLM) and the gate learn from the start
+    for part in (adapter.group_embed, adapter.attn, adapter.film[1], adapter.gate, adapter.base):
+        assert sum(float(p.grad.abs().sum()) for p in part.parameters()) > 0
+    with pytest.raises(ValueError, match="Adapter expects"):
+        adapter(torch.randn(3, 11))
+    proj = MLPProjection(32, 10)
+    assert proj(feat).shape == (3, 7, 10)
+
+
+def test_context_decoder_uses_context_and_drops_tokens_in_training():
+    torch.manual_seed(0)
+    cfg = ImageConfig(cnn_depth=4)
+    enc, dec = ContextEncoder(cfg), ContextDecoder(20, cfg, heads=2, context_drop=0.75)
+    frames = torch.randint(0, 256, (2, 64, 64, 3), dtype=torch.uint8)
+    maps = enc(frames)
+    assert [tuple(m.shape[-2:]) for m in maps] == [(32, 32), (16, 16), (8, 8), (4, 4)]
+    feat = torch.randn(2, 3, 20)
+    dec.eval()
+    out = dec(feat, maps)
+    assert out.shape == (2, 3, 64, 64, 3)
+    torch.testing.assert_close(out, dec(feat, maps))  # no dropping in eval
+    other = enc(torch.randint(0, 256, (2, 64, 64, 3), dtype=torch.uint8))
+    assert not torch.allclose(out, dec(feat, other))  # the context reaches the image
+    dec.train()
+    assert not torch.allclose(dec(feat, maps), dec(feat, maps))  # 75% kv tokens dropped
+    with pytest.raises(ValueError):
+        dec(torch.randn(2, 3, 21), maps)
+
+
+@pytest.fixture(scope="module")
+def drp_world_model():
+    torch.manual_seed(0)
+    cfg = FinetuneConfig.for_env("DRP/Reach-v0", "small", **TINY)
+    return WorldModel(cfg, get_variant("drp"), 4, DRPModel(get_preset("small")), seed=0)
+
+
+def test_drp_train_step_runs_eq_7_8_9(drp_world_model):
+    wm = drp_world_model
+    dae_before = [p.detach().clone() for p in wm.pretrained.mae.parameters()]
+    metrics, post = wm.train_step(make_batch())
+    for key in ("dae/loss_mae_ft", "dyn/loss_dyn_ft", "wm/loss_action", "wm/loss_image",
+                "wm/loss_reward", "wm/kl", "wm/intrinsic_bonus"):
+        assert np.isfinite(metrics[key]), key
+    assert set(wm.optimizers) == {"asdm", "dae", "dynamics"}
+    assert wm.optimizers["dae"].param_groups[0]["lr"] == wm.config.dae_lr
+    assert wm.optimizers["dynamics"].param_groups[0]["lr"] == wm.config.dynamics_lr
+    assert post.deter.shape == (2, 4, 16) and not post.deter.requires_grad
+    assert any(not torch.equal(a, b) for a, b in zip(dae_before, wm.pretrained.mae.parameters(),
+                                                     strict=True))
+
+
+def test_action_loss_does_not_reach_pretrained_stack(drp_world_model):
+    wm = drp_world_model
+    batch = wm.to_torch(make_batch(seed=1))
+    with torch.no_grad():
+        post, _ = wm.pretrained.dynamics.observe(batch["pixels"], wm.aggregate(batch),
+                                                 batch["is_first"])
+    z_feat = wm.pretrained.dynamics.rssm.feature(post)
+    for p in wm.parameters():
+        p.grad = None
+    loss, _, _ = wm.action_loss(batch, z_feat)
+    loss.backward()
+    assert all(p.grad is None for p in wm.pretrained.parameters())
+    assert any(p.grad is not None for p in wm.bridge.parameters())
+
+
+def test_filter_step_shapes(drp_world_model):
+    wm = drp_world_model
+    batch = make_batch(b=2, t=3)
+    state = wm.initial_filter(2)
+    for t in range(3):
+        obs = {k: batch[k][:, t] for k in ("pixels", "atomic_flow", "atomic_coords",
+                                           "atomic_mask")}
+        state = wm.filter_step(state, obs, torch.as_tensor(batch["action"][:, t]),
+                               torch.as_tensor(batch["is_first"][:, t]))
+    assert state.s.deter.shape == (2, 16) and state.z.deter.shape == (2, 200)
+    assert len(state.windows[0]) == 3
+
+
+def test_scratch_world_model_loss_goes_down():
+    torch.manual_seed(0)
+    cfg = FinetuneConfig.for_env("DRP/Reach-v0", "small", model_lr=1e-3, **TINY)
+    wm = WorldModel(cfg, get_variant("scratch"), 4, seed=0)
+    batch = make_batch(seed=2)
+    # smooth frames (a colour ramp per sequence) instead of noise, so there is something to learn
+    ramp = np.linspace(0, 1, 64, dtype=np.float32)[None, None, :, None, None]
+    colour = np.random.default_rng(3).uniform(size=(2, 1, 1, 1, 3)).astype(np.float32)
+    batch["pixels"] = np.broadcast_to(255 * ramp * colour, (2, 4, 64, 64, 3)).astype(np.uint8)
+    const = 64 * 64 * 3 * 0.5 * np.log(2 * np.pi)  # the Gaussian NLL's constant per frame
+    first = wm.train_step(batch)[0]
+    assert "wm/intrinsic_bonus" not in first and "dae/loss_mae_ft" not in first
+    for _ in range(15):
+        last = wm.train_step(batch)[0]
+    assert last["wm/loss_action"] - const < 0.7 * (first["wm/loss_action"] - const)
