@@ -10,8 +10,13 @@ Why DRP/Reach-v0: it has a dense reward (Meta-World's shaped reach reward) and a
 position per episode, so a pixel-based Dreamer makes measurable progress within thousands of env
 steps, which two CPU cores can afford in well under an hour.
 
-The default budget (see ``--steps``, ``--prefill``, ``--episode-steps``) is sized so that three
-seeds fit in about 45 minutes on two CPU cores: measure with ``--jobs 1`` vs ``--jobs 2``.
+The default budget (4000 env steps a seed: 1000 random prefill steps, the 100 warm-up updates of
+IPV, then one update every 5 steps, i.e. ~700 updates; 150-step episodes; evaluations at 2000 and
+4000 steps) assumes ~1.2 s per small-preset update on two idle cores (an estimate: on the shared,
+loaded development machine an update took 6-9 s), so that three seeds run one after another fit
+in about 45 minutes. Updates dominate the cost (an env step is ~11 ms),
+so the budget is set in updates: on a loaded machine the same run takes several times longer.
+Compare ``--jobs 1 --threads 2`` with ``--jobs 2 --threads 1`` on your machine.
 Without ``--pretrained`` the ``scratch`` variant runs (no pre-trained model needed); with it,
 ``drp`` (or ``--variant``).
 
@@ -111,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variant", default=None,
                         help="default: drp with --pretrained, scratch without")
     parser.add_argument("--pretrained", default=None, help="pre-trained folder or shipped name")
-    parser.add_argument("--steps", type=int, default=6000, help="env steps per seed")
+    parser.add_argument("--steps", type=int, default=4000, help="env steps per seed")
     parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1")
     parser.add_argument("--jobs", type=int, default=1, help="seeds run in parallel processes")
     parser.add_argument("--threads", type=int, default=2, help="torch threads per process")
@@ -145,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
           f"return {_summary([np.mean(r['returns']) for r in runs])}")
     print(f"random score   {_summary([r['score'] for r in randoms])}   "
           f"return {_summary([np.mean(r['returns']) for r in randoms])}")
-    print(f"total wall time {total:.0f} s for {args.seeds} seeds ({args.jobs} job(s))")
+    print(f"total wall time {total:.0f} s for {args.seeds} seeds ({args.jobs} job(s) x "
+          f"{args.threads} thread(s))")
     print(f"curves: drp plot {args.logdir} --out {args.logdir}/curves.png")
     print(f"command: {command}")
     return 0
