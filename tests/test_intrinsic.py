@@ -30,10 +30,10 @@ def test_queue_fills_up_to_its_size():
 
 
 def test_deterministic_under_seed():
-    a, b = IntrinsicBonus(32, seed=7), IntrinsicBonus(32, seed=7)
+    a, b = IntrinsicBonus(32, queue_size=256, seed=7), IntrinsicBonus(32, queue_size=256, seed=7)
     for step in range(3):
         torch.testing.assert_close(a(features(step)), b(features(step)))
-    c = IntrinsicBonus(32, seed=8)
+    c = IntrinsicBonus(32, queue_size=256, seed=8)
     assert not torch.equal(c.projection, a.projection)
 
 
