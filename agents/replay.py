@@ -94,14 +94,15 @@ class _PagedArray:
     def gather(self, rows: np.ndarray) -> np.ndarray:
         """Rows at integer indices of any shape -> ``[*rows.shape, *shape]``."""
         flat = rows.reshape(-1)
-        out = np.zeros((flat.size, *self.spec.shape), self.spec.dtype)
+        out = np.empty((flat.size, *self.spec.shape), self.spec.dtype)
         page_ids = flat // self.page_size
         for page_id in np.unique(page_ids):
+            where = np.flatnonzero(page_ids == page_id)
             page = self.pages[page_id]
             if page is None:  # never written: reads as zeros
-                continue
-            sel = page_ids == page_id
-            out[sel] = page[flat[sel] % self.page_size]
+                out[where] = 0
+            else:
+                out[where] = page[flat[where] - page_id * self.page_size]
         return out.reshape(*rows.shape, *self.spec.shape)
 
     @property
@@ -145,9 +146,14 @@ def quantize_flow(flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return codes, scale.astype(np.float32)
 
 
-def dequantize_flow(codes: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`quantize_flow` (up to ``max|u_k| / 254`` per value)."""
-    return codes.astype(np.float32) * scale[..., None, None, None]
+def dequantize_flow(codes, scale):
+    """Inverse of :func:`quantize_flow` (up to ``max|u_k| / 254`` per value).
+
+    Works on numpy arrays and on torch tensors (e.g. codes moved to the GPU by a caller of
+    ``sample(..., dequantize=False)``, which then copies a quarter of the flow bytes)."""
+    if isinstance(codes, np.ndarray):
+        return np.multiply(codes, scale[..., None, None, None], dtype=np.float32)
+    return codes.to(scale.dtype) * scale[..., None, None, None]
 
 
 class ReplayBuffer:
@@ -278,10 +284,12 @@ class ReplayBuffer:
         """How many distinct length-T windows can currently be sampled."""
         return int(np.maximum(self._count - self.seq_len + 1, 0).sum())
 
-    def sample(self, batch_size: int) -> dict[str, np.ndarray]:
+    def sample(self, batch_size: int, dequantize: bool = True) -> dict[str, np.ndarray]:
         """``batch_size`` sequences of ``seq_len`` consecutive steps of one environment each.
 
-        Windows are drawn uniformly over all valid windows of all environments.
+        Windows are drawn uniformly over all valid windows of all environments. With
+        ``dequantize=False``, ``atomic_flow`` stays int8 codes and ``atomic_flow_scale``
+        (float32 [B, T, K]) is added: :func:`dequantize_flow` restores the flow (numpy or torch).
 
         Raises:
             ValueError: if no environment holds ``seq_len`` steps yet.
@@ -303,14 +311,18 @@ class ReplayBuffer:
         oldest = np.where(full, self._pos[env], 0)
         local = (oldest[:, None] + start[:, None] + np.arange(self.seq_len)) % self.env_capacity
         rows = env[:, None] * self._env_stride + local
-        return self._read(rows)
+        return self._read(rows, dequantize)
 
-    def _read(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+    def _read(self, rows: np.ndarray, dequantize: bool = True) -> dict[str, np.ndarray]:
         batch: dict[str, np.ndarray] = {}
         for key in self._obs_keys:
             data = self._fields[key].gather(rows)
             if key == FLOW_KEY:
-                data = dequantize_flow(data, self._fields[key + "_scale"].gather(rows))
+                scale = self._fields[key + "_scale"].gather(rows)
+                if dequantize:
+                    data = dequantize_flow(data, scale)
+                else:
+                    batch[key + "_scale"] = scale
             elif key in (COORDS_KEY, MASK_KEY):
                 data = data.astype(np.float32)
             batch[key] = data

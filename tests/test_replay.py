@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 from gymnasium import spaces
 
 from agents.replay import ReplayBuffer, dequantize_flow, quantize_flow
@@ -65,6 +66,12 @@ def test_sample_shapes_and_dtypes():
     for key, (dtype, shape) in expected.items():
         assert batch[key].dtype == dtype, key
         assert batch[key].shape == shape, key
+    coded = buf.sample(5, dequantize=False)
+    assert coded["atomic_flow"].dtype == np.int8
+    assert coded["atomic_flow_scale"].shape == (5, 10, 4)
+    flow = dequantize_flow(torch.as_tensor(coded["atomic_flow"]),
+                           torch.as_tensor(coded["atomic_flow_scale"]))
+    assert flow.dtype == torch.float32 and flow.shape == (5, 10, 4, 8, 8, 2)
 
 
 def test_sequences_are_consecutive_and_mark_episode_starts():
@@ -115,6 +122,8 @@ def test_flow_quantisation_error_is_small():
     bound = np.abs(flow).max(axis=(-3, -2, -1), keepdims=True) / 254 + 1e-6
     assert np.all(np.abs(back - flow) <= bound)
     assert np.all(back[0, 2] == 0)
+    on_torch = dequantize_flow(torch.as_tensor(codes), torch.as_tensor(scale))
+    np.testing.assert_allclose(on_torch.numpy(), back, rtol=1e-6)
 
 
 def test_save_load_round_trip(tmp_path):
