@@ -1,4 +1,4 @@
-"""Pre-trained parts of DRP: Dual-Attention Encoder, latent dynamics model, video data, pre-training.
+"""Pre-trained parts of DRP: Dual-Attention Encoder, latent dynamics, video data, pre-training.
 
 ::
 
