@@ -3,9 +3,9 @@
 The backend owns three things Meta-World leaves to its caller:
 
 * Task sampling. ``reset(seed)`` of a Meta-World env does not reproduce the goal (the goal vector is
-  drawn before any reseed). Here every reset draws the task's random vector (object and goal
-  positions) from a generator seeded by the episode seed and installs it as an MT1-style task, so
-  the same seed gives the same episode and different seeds give different ones.
+  drawn before any reseed). Here every reset reseeds the env's generator with the episode seed and
+  lets Meta-World draw the task's random vector (object and goal positions) from it, with the
+  task's own rejection rules: the same seed gives the same episode, different seeds differ.
 * Rendering. One fixed camera ("corner" by default, as in IPV), drawn at ``image_size`` with the
   shadow map, multisampling and reflections off: about 10x faster than Meta-World's default
   renderer on CPU. The corner cameras look at the table upside down; frames are returned upright.
@@ -200,12 +200,23 @@ class MetaWorldBackend:
         self._task_kwargs = {
             k: v for k, v in ML1_ARGS_KWARGS[task]["kwargs"].items() if k != "task_id"
         }
+        self._install_task()
         self._renderer = _CameraRenderer(self._env.model, self.image_size, camera)
         self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
         self.render_fps = 1.0 / self._env.dt
         self.max_episode_steps = EPISODE_STEPS
         self.state: np.ndarray | None = None
         self._steps = 0
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        """The MuJoCo model (for probes: body/geom names, cameras)."""
+        return self._env.model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        """The MuJoCo data of the current state."""
+        return self._env.data
 
     @property
     def goal(self) -> np.ndarray:
@@ -217,23 +228,25 @@ class MetaWorldBackend:
         """Ids of the geoms the foreground mask covers (robot and moving objects)."""
         return self._renderer.foreground_geoms.copy()
 
-    def _install_task(self, seed: int) -> None:
-        # The random vector holds the object/goal positions of one MT1 task; drawing it ourselves
-        # from the episode seed makes the episode reproducible.
+    def _install_task(self) -> None:
+        # One MT1-style task fixes the task's options and makes the goal part of the state;
+        # then the random vector (object and goal positions) is redrawn at every reset from the
+        # env's own generator (Meta-World's `seeded_rand_vec` mode, which keeps each task's
+        # rejection sampling), and `reset` reseeds that generator with the episode seed.
         space = self._env._random_reset_space
-        rand_vec = np.random.default_rng(seed).uniform(space.low, space.high, size=space.low.size)
         data = {
             **self._task_kwargs,
-            "rand_vec": rand_vec,
+            "rand_vec": (space.low + space.high) / 2,  # replaced at the first reset
             "env_cls": type(self._env),
-            "partially_observable": False,  # the goal is part of the state, as in MT1
+            "partially_observable": False,
         }
         self._env.set_task(Task(env_name=self.task, data=pickle.dumps(data)))
-        self._env.seed(seed)
+        self._env._freeze_rand_vec = False
+        self._env.seeded_rand_vec = True
 
     def reset(self, seed: int) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
         """Start the episode fixed by ``seed``: (frame, foreground, info)."""
-        self._install_task(int(seed))
+        self._env.seed(int(seed))  # the task's random vector is drawn from this generator
         state, _ = self._env.reset()
         self._steps = 0
         self.state = state
