@@ -21,8 +21,11 @@ continued (a new one starts, marked is_first in the replay).
 With ``num_envs > 1`` the steps are collected from ``gymnasium.make_vec(..., "async")``; a
 vector step adds up to ``num_envs`` env steps, so ``train(steps)`` may end up to
 ``num_envs - 1`` steps past ``steps``. An env step is an action taken: the reset step of the
-next-step autoreset is stored (is_first) but not counted. The filter state of line 7 is started
-when the prefill ends (the prefill needs no model).
+next-step autoreset is stored (is_first) but not counted. The async workers are started with
+"spawn" (MuJoCo's EGL contexts hang in a forked child), so a script that trains with
+``num_envs > 1`` needs the usual ``if __name__ == "__main__":`` guard.
+
+The filter state of line 7 is started when the prefill ends (the prefill needs no model).
 """
 
 from __future__ import annotations
@@ -134,7 +137,15 @@ class Finetuner:
         torch.manual_seed(self.seed)
         np.random.seed(self.seed)
         # The evaluation env doubles as the check that the env emits what the variant reads.
-        self.eval_env = make_env(env_id, self.env_kwargs, config.eval_episode_steps)
+        try:
+            self.eval_env = make_env(env_id, self.env_kwargs, config.eval_episode_steps)
+        except ValueError as err:
+            if not self.env_kwargs:
+                raise
+            raise ValueError(
+                f"variant {variant.name!r} needs gym.make({env_id!r}, **{self.env_kwargs}) "
+                f"(an environment that extracts {variant.name} atomic actions): {err}"
+            ) from err
         space = self.eval_env.observation_space
         check_observation_space(variant, space, env_id)
         if pretrained_model is not None:
@@ -181,10 +192,14 @@ class Finetuner:
 
         Every check (unknown variant, env without the observations the variant reads, a
         pre-trained folder that is not a DRP checkpoint or does not match the variant) raises
-        ``ValueError`` here, before any training.
+        ``ValueError`` here, before any training. ``overrides`` are FinetuneConfig fields (strings
+        are converted); a resumed run keeps its stored config.
         """
         v = get_variant(variant)
         if logdir is not None and latest_checkpoint(logdir) is not None:
+            if overrides:
+                warnings.warn(f"resuming {logdir}: its stored config is used, the overrides "
+                              f"{sorted(overrides)} are ignored", stacklevel=2)
             ft = cls.load(logdir, device=device)
             if ft.env_id != env_id or ft.variant.name != v.name:
                 raise ValueError(

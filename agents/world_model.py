@@ -327,8 +327,7 @@ class WorldModel(nn.Module):
             o.load_state_dict(state["optimizers"][k])
         if self.intrinsic is not None and state.get("intrinsic") is not None:
             self.intrinsic.load_state_dict(state["intrinsic"])
-        self.generator.set_state(state["generator"].cpu() if self.device.type == "cpu"
-                                 else state["generator"])
+        self.generator.set_state(state["generator"].cpu())  # a CPU ByteTensor on every device
 
 
 def _null():
