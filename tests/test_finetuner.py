@@ -1,8 +1,4 @@
-"""Finetuner end to end on a real DRP environment: Algorithm 2, evaluation, checkpoints, resume.
-
-Seed 1 is used on DRP/Reach-v0 because its first episodes avoid a Meta-World reach goal that
-drp_envs' fixed-task reset cannot redraw (reported; see the agents report).
-"""
+"""Finetuner end to end on a real DRP environment: Algorithm 2, evaluation, checkpoints, resume."""
 
 import json
 import os
