@@ -173,6 +173,7 @@ class Finetuner:
         self._venv: gym.vector.VectorEnv | None = None
         self._logger = None
         self._last_eval: dict[str, Any] | None = None
+        self._without_replay = False  # loaded with with_replay=False: never save or train
 
     # ---------------------------------------------------------------------------- building
     @classmethod
@@ -221,12 +222,15 @@ class Finetuner:
                           stacklevel=2)
         ft = cls(env_id, config, v, model, seed=seed, logdir=logdir, num_envs=num_envs,
                  device=device, pretrained_source=source)
-        ft._open_logger(resume_step=None)
         return ft
 
     @classmethod
-    def load(cls, path: str | Path, device: torch.device | str | None = None) -> Finetuner:
-        """Rebuild a run from a checkpoint file or from a logdir (its latest checkpoint)."""
+    def load(cls, path: str | Path, device: torch.device | str | None = None,
+             with_replay: bool = True) -> Finetuner:
+        """Rebuild a run from a checkpoint file or from a logdir (its latest checkpoint).
+
+        ``with_replay=False`` skips reading the replay file (enough to evaluate the policy; the
+        replay stays empty, so do not resume training from such an instance)."""
         path = Path(path)
         logdir = None
         if path.is_dir():
@@ -251,16 +255,17 @@ class Finetuner:
         ft = cls(state["env_id"], config, variant, model, seed=state["seed"], logdir=logdir,
                  num_envs=state["num_envs"], device=device,
                  pretrained_source=state.get("pretrained_source"))
-        ft._restore(state, path.parent / state["replay_file"])
-        ft._open_logger(resume_step=ft.env_steps)
+        ft._restore(state, path.parent / state["replay_file"] if with_replay else None)
         return ft
 
-    def _open_logger(self, resume_step: int | None) -> None:
-        if self.logdir is None:
+    def _open_logger(self) -> None:
+        """Open the run folder's logger (at the first train/log call). Entries logged after the
+        current step (by a run killed after its last checkpoint) are dropped."""
+        if self.logdir is None or self._logger is not None:
             return
         from drp_models.runs import RunLogger
 
-        self._logger = RunLogger(self.logdir, self.run_config(), resume_step=resume_step)
+        self._logger = RunLogger(self.logdir, self.run_config(), resume_step=self.env_steps)
 
     def run_config(self) -> dict[str, Any]:
         """What config.json records about this run."""
@@ -272,6 +277,9 @@ class Finetuner:
     def train(self, steps: int, progress: bool = True) -> dict[str, Any]:
         """Run Algorithm 2 until ``env_steps`` reaches ``steps`` (total, over resumes)."""
         cfg = self.config
+        if self._without_replay:
+            raise ValueError("this Finetuner was loaded with with_replay=False: it cannot train")
+        self._open_logger()
         venv, obs = self._collector()
         start_steps, start_time = self.env_steps, time.time()
         sums: dict[str, float] = defaultdict(float)
@@ -432,6 +440,7 @@ class Finetuner:
         self._log(metrics)
 
     def _log(self, metrics: dict[str, float]) -> None:
+        self._open_logger()
         if self._logger is not None:
             self._logger.log(self.env_steps, metrics)
 
@@ -441,6 +450,8 @@ class Finetuner:
 
         Default: ``<logdir>/checkpoints/step-<env_steps>.pt`` with the replay beside it as
         ``replay-<env_steps>.npz``; older checkpoints beyond the newest two are deleted."""
+        if self._without_replay:
+            raise ValueError("this Finetuner was loaded with with_replay=False: it cannot save")
         if path is None:
             if self.logdir is None:
                 raise ValueError("save() needs a path when the Finetuner has no logdir")
@@ -490,10 +501,13 @@ class Finetuner:
             if p.name not in keep_replays:
                 p.unlink(missing_ok=True)
 
-    def _restore(self, state: dict[str, Any], replay_path: Path) -> None:
+    def _restore(self, state: dict[str, Any], replay_path: Path | None) -> None:
         self.world_model.load_state_dict_all(state["world_model"])
         self.behavior.load_state_dict_all(state["behavior"])
-        self.replay = ReplayBuffer.load(replay_path)
+        if replay_path is not None:
+            self.replay = ReplayBuffer.load(replay_path)
+        else:
+            self._without_replay = True
         self.env_steps = int(state["env_steps"])
         self.updates = int(state["updates"])
         self.episodes = int(state["episodes"])

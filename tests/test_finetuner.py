@@ -98,6 +98,12 @@ def test_end_to_end_train_evaluate_resume(checkpoint, tmp_path):
     steps = [m["step"] for m in read_metrics(logdir) if "wm/loss_action" in m]
     assert steps == sorted(set(steps))  # no step logged twice across the resume
     again.close()
+    viewer = Finetuner.load(logdir, with_replay=False)  # enough to evaluate the policy
+    assert viewer.env_steps == 70 and len(viewer.replay) == 0
+    assert viewer.evaluate(1)["lengths"] == [8]
+    with pytest.raises(ValueError, match="with_replay=False"):
+        viewer.save()
+    viewer.close()
     with pytest.raises(ValueError, match="holds a run of"):
         Finetuner.from_env("DRP/Reach-v0", pretrained=checkpoint, logdir=logdir,
                            variant="mlp-adapter")
