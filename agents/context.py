@@ -17,6 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from drp_models.config import ImageConfig
 from drp_models.networks import preprocess
 
 
@@ -27,7 +28,7 @@ class ContextEncoder(nn.Module):
     stages 32, 16, 8, 4 (at 64 x 64).
     """
 
-    def __init__(self, image_cfg) -> None:
+    def __init__(self, image_cfg: ImageConfig) -> None:
         super().__init__()
         s, d = image_cfg.image_size, image_cfg.cnn_depth
         if s % 16:
@@ -89,7 +90,7 @@ class ContextDecoder(nn.Module):
         context_drop: fraction of context tokens dropped in training (IPV: 0.75).
     """
 
-    def __init__(self, feature_dim: int, image_cfg, heads: int = 4,
+    def __init__(self, feature_dim: int, image_cfg: ImageConfig, heads: int = 4,
                  context_drop: float = 0.75) -> None:
         super().__init__()
         s, d = image_cfg.image_size, image_cfg.cnn_depth

@@ -85,7 +85,7 @@ def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None,
         ) from err
 
 
-class _Policy:
+class ActorPolicy:
     """Actor mode on one environment, with the recurrent filter state inside (``reset()``)."""
 
     def __init__(self, finetuner: Finetuner, sample: bool = False) -> None:
@@ -154,6 +154,11 @@ class Finetuner:
         action_space = self.eval_env.action_space
         if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
             raise ValueError(f"{env_id!r} must have a 1-D Box action space, got {action_space}")
+        if tuple(space.spaces["pixels"].shape) != (config.image_size, config.image_size, 3):
+            raise ValueError(
+                f"{env_id!r} emits pixels {tuple(space.spaces['pixels'].shape)}, the config "
+                f"expects ({config.image_size}, {config.image_size}, 3) (field image_size)"
+            )
         self.observation_space, self.action_space = space, action_space
         self.action_dim = int(action_space.shape[0])
         if pretrained_model is not None:
@@ -410,9 +415,9 @@ class Finetuner:
         action = actor(feat).sample() if sample else actor.mode(feat)
         return action.float().cpu().numpy()
 
-    def policy(self) -> _Policy:
+    def policy(self) -> ActorPolicy:
         """The actor's mode on one env, recurrent state inside; call ``.reset()`` per episode."""
-        return _Policy(self)
+        return ActorPolicy(self)
 
     # -------------------------------------------------------------------------- evaluation
     def evaluate(self, episodes: int = 10, video_path: str | Path | None = None,

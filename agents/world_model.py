@@ -96,7 +96,8 @@ class WorldModel(nn.Module):
         self.pretrained = pretrained if variant.pretrained else None
         if image_cfg is None:
             image_cfg = (pretrained.config.image if self.pretrained is not None
-                         else ImageConfig(cnn_depth=config.cnn_depth))
+                         else ImageConfig(image_size=config.image_size,
+                                          cnn_depth=config.cnn_depth))
         # the ASDM's decoder and context encoder use the fine-tuning preset's conv depth
         self.image_cfg = ImageConfig(image_size=image_cfg.image_size, channels=image_cfg.channels,
                                      cnn_depth=config.cnn_depth)
