@@ -202,18 +202,20 @@ class Finetuner:
         are converted); a resumed run keeps its stored config.
         """
         v = get_variant(variant)
+        config = FinetuneConfig.for_env(env_id, preset, **overrides)
         if logdir is not None and latest_checkpoint(logdir) is not None:
-            if overrides:
-                warnings.warn(f"resuming {logdir}: its stored config is used, the overrides "
-                              f"{sorted(overrides)} are ignored", stacklevel=2)
             ft = cls.load(logdir, device=device)
             if ft.env_id != env_id or ft.variant.name != v.name:
                 raise ValueError(
                     f"{logdir} holds a run of {ft.env_id!r} / variant {ft.variant.name!r}, not "
                     f"{env_id!r} / {v.name!r}: use another logdir"
                 )
+            differ = sorted(k for k in overrides
+                            if getattr(config, k) != getattr(ft.config, k))
+            if differ:
+                warnings.warn(f"resuming {logdir}: its stored config is used; the overrides "
+                              f"{differ} differ from it and are ignored", stacklevel=2)
             return ft
-        config = FinetuneConfig.for_env(env_id, preset, **overrides)
         model, source = None, None
         if v.pretrained:
             if pretrained is None:
