@@ -29,6 +29,8 @@ class DMCRemasteredEnv(DRPEnv):
         sim_steps: simulator steps per episode (DMCR: 1000).
         foreground: mask source, ``"auto"`` / ``"depth"`` / ``"segmentation"`` (see
             :class:`~drp_envs.dmc.DMCBackend`).
+        atomic_mode: ``"local"`` (K flow patches) or ``"global"`` (one token: the whole flow
+            field, the paper's Global Flow ablation).
 
     Raises:
         ValueError: for an unknown domain/task (the message lists the valid ones) or factor.
@@ -48,6 +50,7 @@ class DMCRemasteredEnv(DRPEnv):
         camera_id: int | None = None,
         sim_steps: int = SIM_STEPS_PER_EPISODE,
         foreground: str = "auto",
+        atomic_mode: str = "local",
     ) -> None:
         backend = DMCBackend(
             domain,
@@ -66,4 +69,5 @@ class DMCRemasteredEnv(DRPEnv):
             patch_size=patch_size,
             image_size=image_size,
             render_mode=render_mode,
+            atomic_mode=atomic_mode,
         )
