@@ -1,3 +1,26 @@
-"""Dreamer-style fine-tuning on the pre-trained DRP models (Algorithm 2)."""
+"""Dreamer-style fine-tuning on the pre-trained DRP models (Algorithm 2).
+
+::
+
+    from agents import Finetuner
+    ft = Finetuner.from_env("DRP/WalkerRun-v0", pretrained="drp-small-sim", variant="drp")
+    ft.train(steps=10_000)
+    print(ft.evaluate(episodes=10))
+"""
 
 import drp_envs  # noqa: F401  (registers the DRP/* ids)
+from agents.config import FinetuneConfig
+from agents.evaluation import random_policy, run_episodes
+from agents.finetuner import ActorPolicy, Finetuner
+from agents.variants import VARIANTS, Variant, get_variant
+
+__all__ = [
+    "VARIANTS",
+    "ActorPolicy",
+    "FinetuneConfig",
+    "Finetuner",
+    "Variant",
+    "get_variant",
+    "random_policy",
+    "run_episodes",
+]
