@@ -80,11 +80,14 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MUJOCO_GL="egl",
                PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     start = time.time()
-    proc = subprocess.run(finetune_command(args, seed, logdir), cwd=ROOT, env=env,
-                          capture_output=True, text=True)
+    try:
+        proc = subprocess.run(finetune_command(args, seed, logdir), cwd=ROOT, env=env,
+                              capture_output=True, text=True, timeout=args.seed_timeout)
+    except subprocess.TimeoutExpired:
+        return {"seed": seed, "error": f"timed out after {args.seed_timeout} s"}
     wall = time.time() - start
     if proc.returncode != 0:
-        raise RuntimeError(f"seed {seed} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+        return {"seed": seed, "error": f"exit {proc.returncode}: {proc.stderr[-2000:]}"}
     lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
     result = json.loads(lines[-1])
     return {"seed": seed, "wall_s": wall, "logdir": str(logdir), **result}
@@ -125,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-every", type=int, default=2000, help="env steps between evals")
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--logdir", default="runs/learning")
+    parser.add_argument("--seed-timeout", type=float, default=None,
+                        help="give up on a seed after this many seconds")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="extra FinetuneConfig override (repeatable)")
     args = parser.parse_args(argv)
@@ -140,7 +145,14 @@ def main(argv: list[str] | None = None) -> int:
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         runs = list(pool.map(lambda s: run_seed(args, s), range(args.seeds)))
     total = time.time() - start
-    randoms = [random_baseline(args, s) for s in range(args.seeds)]
+    for run in runs:
+        if "error" in run:
+            print(f"seed {run['seed']} failed: {run['error']}")
+    runs = [run for run in runs if "error" not in run]
+    if not runs:
+        print("every seed failed")
+        return 1
+    randoms = [random_baseline(args, run["seed"]) for run in runs]
     print(f"{'seed':>4s} {'score':>8s} {'return':>9s} {'random score':>13s} "
           f"{'random return':>14s} {'wall s':>8s}")
     for run, rnd in zip(runs, randoms, strict=True):
@@ -154,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.threads} thread(s))")
     print(f"curves: drp plot {args.logdir} --out {args.logdir}/curves.png")
     print(f"command: {command}")
-    return 0
+    return 0 if len(runs) == args.seeds else 1
 
 
 if __name__ == "__main__":
