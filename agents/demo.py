@@ -1,0 +1,134 @@
+"""``drp demo`` (what ``make demo`` runs): a short fine-tuning run from the shipped weights.
+
+Fine-tunes the small preset on ``DRP/WalkerRun-v0`` from ``drp-small-sim`` for a budget that ends
+within about 15 minutes on two CPU cores, then evaluates the agent beside a random policy on the
+same episode seeds, and writes a learning-curve PNG and an evaluation video.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.evaluation import random_policy, run_episodes
+from agents.finetuner import Finetuner
+from agents.plotting import run_curve
+
+DEMO_ENV = "DRP/WalkerRun-v0"
+DEMO_PRETRAINED = "drp-small-sim"
+# Budget of the demo, sized for two CPU cores (see the README for the measured time).
+DEMO_STEPS = 2000  # env steps in all, the first 1000 of them random prefill (Table 5, DMCR)
+DEMO_OVERRIDES: dict[str, Any] = {
+    "warmup_updates": 10,  # IPV uses 100; the demo has a few hundred updates in all
+    "eval_every": 500,  # env steps between the learning curve's evaluation points
+    "eval_episodes": 1,  # per learning-curve point
+    "log_every": 250,
+    "checkpoint_every": 1000,
+}
+
+
+def _learning_curve(logdir: Path, random_score: float, out_png: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
+    x, y = run_curve(logdir, "eval/score")
+    axes[0].plot(x, y, "o-", label="DRP (actor mode)")
+    tx, ty = run_curve(logdir, "train/return")
+    if len(tx):
+        axes[0].plot(tx, ty, "s", alpha=0.6, label="training episodes")
+    axes[0].axhline(random_score, color="gray", ls="--", label="random policy")
+    axes[0].set_xlabel("env steps")
+    axes[0].set_ylabel("episode return")
+    axes[0].set_title(f"{DEMO_ENV}: evaluation return")
+    axes[0].legend(fontsize="small")
+    losses = (("wm/loss_action", "L_action (Eq. 9)"), ("wm/loss_reward", "reward NLL"),
+              ("dae/loss_mae_ft", "L_MAE ft (Eq. 7)"))
+    for key, label in losses:
+        lx, ly = run_curve(logdir, key)
+        if len(lx):
+            axes[1].plot(lx, ly / max(abs(ly[0]), 1e-9), label=label)
+    axes[1].set_xlabel("env steps")
+    axes[1].set_ylabel("loss / first value")
+    axes[1].set_title("fine-tuning losses")
+    axes[1].legend(fontsize="small")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_png)
+    plt.close(fig)
+    return out_png
+
+
+def _eval_env_kwargs(ft: Finetuner) -> dict[str, Any]:
+    steps = ft.config.eval_episode_steps
+    return {} if steps is None else {"max_episode_steps": steps}
+
+
+def run_demo(
+    out_dir: str | Path = "runs/demo",
+    steps: int = DEMO_STEPS,
+    episodes: int = 3,
+    seed: int = 0,
+    pretrained: str = DEMO_PRETRAINED,
+    env_id: str = DEMO_ENV,
+    **overrides: Any,
+) -> dict[str, Any]:
+    """Fine-tune, evaluate against a random policy, and write ``curve.png`` and ``eval.mp4``.
+
+    ``overrides`` are FinetuneConfig fields on top of :data:`DEMO_OVERRIDES`.
+    """
+    out = Path(out_dir)
+    start = time.time()
+    ft = Finetuner.from_env(env_id, pretrained=pretrained, variant="drp", preset="small",
+                            seed=seed, logdir=out / "run", **{**DEMO_OVERRIDES, **overrides})
+    ft.train(steps)
+    eval_seed = 10_000 + seed  # episodes never seen in training, the same for both policies
+    agent = ft.evaluate(episodes=episodes, video_path=out / "eval.mp4", seed=eval_seed)
+    rand = run_episodes(env_id, random_policy(ft.action_space, seed), episodes, seed=eval_seed,
+                        env_kwargs=_eval_env_kwargs(ft))
+    curve = _learning_curve(out / "run", rand["score"], out / "curve.png")
+    result = {
+        "env": env_id,
+        "env_steps": ft.env_steps,
+        "updates": ft.updates,
+        "agent_return": agent["score"],
+        "agent_returns": agent["returns"],
+        "random_return": rand["score"],
+        "random_returns": rand["returns"],
+        "minutes": (time.time() - start) / 60,
+        "curve": str(curve),
+        "video": str(out / "eval.mp4"),
+        "run": str(out / "run"),
+    }
+    (out / "result.json").write_text(json.dumps(result, indent=1) + "\n")
+    ft.close()
+    return result
+
+
+def _run(args: argparse.Namespace) -> int:
+    r = run_demo(args.out, steps=args.steps, episodes=args.episodes, seed=args.seed)
+    spread = np.std(r["agent_returns"]), np.std(r["random_returns"])
+    print(f"\n{r['env']} after {r['env_steps']} env steps ({r['updates']} updates, "
+          f"{r['minutes']:.1f} min):")
+    print(f"  DRP agent return     {r['agent_return']:8.1f} +- {spread[0]:.1f}")
+    print(f"  random policy return {r['random_return']:8.1f} +- {spread[1]:.1f}")
+    print(f"learning curve: {r['curve']}\nevaluation video: {r['video']}\nrun folder: {r['run']}")
+    return 0
+
+
+def add_command(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``drp demo``."""
+    p = subparsers.add_parser("demo", help="short fine-tuning run from the shipped weights")
+    p.add_argument("--out", default="runs/demo", help="output folder")
+    p.add_argument("--steps", type=int, default=DEMO_STEPS, help="env steps in all")
+    p.add_argument("--episodes", type=int, default=3, help="evaluation episodes per policy")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_run)

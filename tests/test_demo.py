@@ -1,0 +1,47 @@
+"""The demo's pieces on a tiny budget: fine-tune, score beside a random policy, curve and video."""
+
+import json
+
+import pytest
+import torch
+
+from agents.demo import add_command, run_demo
+from drp_models.config import get_preset
+from drp_models.model import DRPModel
+from drp_models.pretrained import save_pretrained
+
+TINY = dict(deter=16, hidden=16, stoch=4, classes=4, cnn_depth=4, reward_units=16,
+            reward_layers=1, actor_units=16, actor_layers=1, critic_units=16, critic_layers=1,
+            adapter_dim=16, adapter_group_dim=8, adapter_heads=2, context_heads=2, horizon=3,
+            batch_size=2, seq_len=6, replay_capacity=2000, episode_steps=20,
+            eval_episode_steps=10, prefill=20, eval_every=20, log_every=10, train_every=10,
+            warmup_updates=1)
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory):
+    path = tmp_path_factory.mktemp("pretrained") / "small"
+    torch.manual_seed(0)
+    save_pretrained(DRPModel(get_preset("small")), path)
+    return path
+
+
+def test_demo_writes_score_curve_and_video(pretrained, tmp_path):
+    result = run_demo(tmp_path, steps=40, episodes=1, pretrained=str(pretrained), **TINY)
+    assert result["env_steps"] == 40 and result["updates"] >= 2
+    for key in ("agent_return", "random_return"):
+        assert isinstance(result[key], float)
+    assert (tmp_path / "curve.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "eval.mp4").stat().st_size > 1000
+    saved = json.loads((tmp_path / "result.json").read_text())
+    assert saved["agent_returns"] == result["agent_returns"]
+    assert len(saved["random_returns"]) == 1
+
+
+def test_demo_command_defaults():
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    add_command(parser.add_subparsers())
+    args = parser.parse_args(["demo"])
+    assert args.out == "runs/demo" and args.steps > 1000
