@@ -19,6 +19,9 @@ METAWORLD_TASKS: dict[str, str] = {
     "DRP/DoorLock-v0": "door-lock-v3",
 }
 ENV_IDS: tuple[str, ...] = tuple(DMCR_TASKS) + tuple(METAWORLD_TASKS)
+# Any other task: gym.make("DRP/DMC-v0", domain="finger", task="spin") or
+# gym.make("DRP/MetaWorld-v0", task="pick-place-v3").
+GENERIC_IDS: tuple[str, ...] = ("DRP/DMC-v0", "DRP/MetaWorld-v0")
 
 DMCR_EPISODE_STEPS = 500  # 1000 simulator steps at action repeat 2
 METAWORLD_EPISODE_STEPS = 500
@@ -42,3 +45,9 @@ def register_envs() -> None:
                 kwargs={"task": task},
                 max_episode_steps=METAWORLD_EPISODE_STEPS,
             )
+    if "DRP/DMC-v0" not in gym.registry:
+        gym.register("DRP/DMC-v0", entry_point="drp_envs.dmc:DMCRemasteredEnv",
+                     max_episode_steps=DMCR_EPISODE_STEPS)
+    if "DRP/MetaWorld-v0" not in gym.registry:
+        gym.register("DRP/MetaWorld-v0", entry_point="drp_envs.metaworld:MetaWorldEnv",
+                     max_episode_steps=METAWORLD_EPISODE_STEPS)

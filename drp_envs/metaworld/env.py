@@ -23,8 +23,7 @@ class MetaWorldEnv(DRPEnv):
 
     The six tasks of the paper are registered (``DRP/DrawerOpen-v0``, ...). Any other v3 task::
 
-        from drp_envs.metaworld import MetaWorldEnv
-        env = MetaWorldEnv(task="pick-place-v3")
+        env = gymnasium.make("DRP/MetaWorld-v0", task="pick-place-v3")
 
     Args:
         task: a Meta-World v3 task name (:func:`~drp_envs.metaworld.metaworld_task_names`).
@@ -33,6 +32,8 @@ class MetaWorldEnv(DRPEnv):
         image_size: side of the square frames.
         render_mode: ``None`` or ``"rgb_array"``.
         camera: Meta-World camera name.
+        atomic_mode: ``"local"`` (K flow patches) or ``"global"`` (one token: the whole flow
+            field, the paper's Global Flow ablation).
     """
 
     def __init__(
@@ -43,12 +44,15 @@ class MetaWorldEnv(DRPEnv):
         image_size: int = 64,
         render_mode: str | None = None,
         camera: str = "corner",
+        atomic_mode: str = "local",
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         backend = MetaWorldBackend(task, image_size=image_size, camera=camera)
         try:
-            super().__init__(backend, num_points, patch_size, image_size, render_mode)
+            super().__init__(
+                backend, num_points, patch_size, image_size, render_mode, atomic_mode=atomic_mode
+            )
         except Exception:
             backend.close()
             raise
