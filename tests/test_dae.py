@@ -9,15 +9,6 @@ from drp_models.config import DAEConfig, get_preset
 from drp_models.dae import DualAttentionEncoder
 from drp_models.mae import MotionMAE, mae_loss, random_token_mask
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """One intra-op thread: on the shared 2-core machine two threads run up to 30x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 SMALL = get_preset("small").dae
 B, T, K, P = 2, 5, SMALL.num_points, SMALL.patch_size
 

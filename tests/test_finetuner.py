@@ -20,8 +20,6 @@ from drp_models.model import DRPModel
 from drp_models.pretrained import save_pretrained
 from drp_models.runs import read_metrics
 
-torch.set_num_threads(1)  # small ops on a shared 2-core machine: one thread is much faster
-
 TINY = dict(deter=16, hidden=16, stoch=4, classes=4, cnn_depth=4, reward_units=16,
             reward_layers=1, actor_units=16, actor_layers=1, critic_units=16, critic_layers=1,
             adapter_dim=16, adapter_group_dim=8, adapter_heads=2, context_heads=2, horizon=3,

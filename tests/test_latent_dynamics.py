@@ -19,15 +19,6 @@ from drp_models.latent_dynamics import LatentDynamicsModel
 from drp_models.model import DRPModel
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """One intra-op thread: on the shared 2-core machine two threads run up to 30x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def synthetic_clips(b: int = 2, t: int = 4, k: int = 16, p: int = 16, seed: int = 0) -> dict:
     """Seeded clips of a square moving at a per-clip velocity, with matching flow patches."""
     g = torch.Generator().manual_seed(seed)

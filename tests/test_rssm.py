@@ -9,15 +9,6 @@ from drp_models.config import RSSMConfig, get_preset
 from drp_models.networks import MLP, ConvDecoder, ConvEncoder, image_nll, postprocess, preprocess
 from drp_models.rssm import RSSM, RSSMState, categorical_kl
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """One intra-op thread: on the shared 2-core machine two threads run up to 30x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 CFG = RSSMConfig(deter=32, hidden=32, stoch=4, classes=5)
 
 
