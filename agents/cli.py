@@ -31,6 +31,8 @@ EXTERNAL_COMMANDS: tuple[tuple[str, str], ...] = (
     ("drp_models.extract", "add_command"),
     ("drp_models.sim_corpus", "add_command"),
     ("drp_models.pretrain", "add_command"),
+    ("drp_models.visualize", "add_command"),
+    ("agents.demo", "add_command"),
 )
 
 

@@ -25,14 +25,17 @@ DEMO_PRETRAINED = "drp-small-sim"
 DEMO_STEPS = 2000  # env steps in all, the first 1000 of them random prefill (Table 5, DMCR)
 DEMO_OVERRIDES: dict[str, Any] = {
     "warmup_updates": 10,  # IPV uses 100; the demo has a few hundred updates in all
-    "eval_every": 500,  # env steps between the learning curve's evaluation points
+    "eval_every": 500,  # env steps between the learning curve's evaluation points (the
+    # points during the 1000 prefill steps show the untrained actor)
     "eval_episodes": 1,  # per learning-curve point
-    "log_every": 250,
+    "log_every": 100,
     "checkpoint_every": 1000,
 }
 
 
-def _learning_curve(logdir: Path, random_score: float, out_png: Path) -> Path:
+def _learning_curve(
+    logdir: Path, random_score: float, final: tuple[int, float], out_png: Path
+) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -40,7 +43,8 @@ def _learning_curve(logdir: Path, random_score: float, out_png: Path) -> Path:
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
     x, y = run_curve(logdir, "eval/score")
-    axes[0].plot(x, y, "o-", label="DRP (actor mode)")
+    x, y = np.append(x, final[0]), np.append(y, final[1])
+    axes[0].plot(x, y, "o-", label="DRP agent (actor mode)")
     tx, ty = run_curve(logdir, "train/return")
     if len(tx):
         axes[0].plot(tx, ty, "s", alpha=0.6, label="training episodes")
@@ -94,7 +98,8 @@ def run_demo(
     agent = ft.evaluate(episodes=episodes, video_path=out / "eval.mp4", seed=eval_seed)
     rand = run_episodes(env_id, random_policy(ft.action_space, seed), episodes, seed=eval_seed,
                         env_kwargs=_eval_env_kwargs(ft))
-    curve = _learning_curve(out / "run", rand["score"], out / "curve.png")
+    final = (ft.env_steps, agent["score"])
+    curve = _learning_curve(out / "run", rand["score"], final, out / "curve.png")
     result = {
         "env": env_id,
         "env_steps": ft.env_steps,
