@@ -3,20 +3,10 @@
 import argparse
 
 import pytest
-import torch
 
 from agents.cli import build_parser, main, parse_overrides
 from agents.variants import VARIANTS
 from drp_models.runs import RunLogger
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # Tiny batches: one thread avoids OpenMP spin-waiting on a loaded 2-core machine.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def subcommands(parser: argparse.ArgumentParser) -> set[str]:
@@ -26,7 +16,8 @@ def subcommands(parser: argparse.ArgumentParser) -> set[str]:
 
 def test_parser_has_all_subcommands():
     names = subcommands(build_parser())
-    assert {"preview", "extract", "videos", "pretrain", "finetune", "eval", "plot"} <= names
+    assert {"preview", "extract", "videos", "pretrain", "finetune", "eval", "plot", "demo",
+            "visualize"} <= names
 
 
 def test_bad_variant_exits_2_with_the_list(capsys):

@@ -13,16 +13,6 @@ from drp_models.model import DRPModel
 from drp_models.pretrained import save_pretrained
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # Tiny batches: one thread avoids OpenMP spin-waiting on a loaded 2-core machine (measured
-    # 25x slower DAE forwards with 2 threads under load).
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def pretrained_dir(tmp_path_factory):
     torch.manual_seed(0)
