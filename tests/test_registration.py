@@ -60,9 +60,10 @@ def test_importing_agents_registers_the_ids():
     out = _fresh_python(
         "import gymnasium as gym, agents\n"
         "ids = [i for i in gym.registry if i.startswith('DRP/')]\n"
-        "print(len(ids))\n"
+        "print(','.join(sorted(ids)))\n"
     )
-    assert out.strip().splitlines()[-1] == "9"
+    expected = sorted(drp_envs.ENV_IDS + drp_envs.registration.GENERIC_IDS)
+    assert out.strip().splitlines()[-1] == ",".join(expected)
 
 
 @pytest.mark.parametrize("env_id", drp_envs.ENV_IDS)
@@ -141,3 +142,25 @@ def test_preview_command(tmp_path, capsys):
         assert (tmp_path / name).stat().st_size > 0
         assert str(tmp_path / name) in printed
     assert cli_main(["preview", "--env", "DRP/Nope-v0", "--out", str(tmp_path)]) == 2
+
+
+@pytest.mark.parametrize(
+    "env_id, kwargs, action_dim",
+    [("DRP/DMC-v0", {"domain": "finger", "task": "spin"}, 2),
+     ("DRP/MetaWorld-v0", {"task": "pick-place-v3"}, 4)],
+)
+def test_generic_ids_make_any_task(env_id, kwargs, action_dim):
+    env = gym.make(env_id, **kwargs)
+    obs, _ = env.reset(seed=0)
+    assert env.action_space.shape == (action_dim,)
+    assert obs["pixels"].shape == (64, 64, 3) and obs["atomic_flow"].shape == (16, 16, 16, 2)
+    env.close()
+
+
+def test_global_flow_mode_gives_one_token():
+    env = gym.make("DRP/Reach-v0", atomic_mode="global")
+    env.reset(seed=0)
+    obs, *_ = env.step(env.action_space.sample())
+    assert obs["atomic_flow"].shape == (1, 16, 16, 2) and obs["atomic_mask"].tolist() == [1.0]
+    assert env.observation_space["atomic_flow"].shape == (1, 16, 16, 2)
+    env.close()
