@@ -6,17 +6,19 @@ uniform random policy evaluated on the same episodes (same env, same episode see
 lengths). The score is the success rate on Meta-World (mean return on DMCR); the mean return is
 printed too, as it moves long before the success rate does.
 
-Why DRP/Reach-v0: it has a dense reward (Meta-World's shaped reach reward) and a single goal
-position per episode, so a pixel-based Dreamer makes measurable progress within thousands of env
-steps, which two CPU cores can afford in well under an hour.
+Why DRP/Reach-v0: it has a dense reward (Meta-World's shaped reach reward), a single goal
+position per episode and no object to manipulate, the cheapest task on which a pixel-based
+Dreamer can show progress; whether a given budget beats random is what this script measures (at
+1250 steps / 170 updates it did not: see the project report).
 
-The default budget (4000 env steps a seed: 1000 random prefill steps, the 100 warm-up updates of
-IPV, then one update every 5 steps, i.e. ~700 updates; 150-step episodes; evaluations at 2000 and
-4000 steps) assumes ~1.2 s per small-preset update on two idle cores (an estimate: on the shared,
-loaded development machine an update took 6-9 s), so that three seeds run one after another fit
-in about 45 minutes. Updates dominate the cost (an env step is ~11 ms),
-so the budget is set in updates: on a loaded machine the same run takes several times longer.
-Compare ``--jobs 1 --threads 2`` with ``--jobs 2 --threads 1`` on your machine.
+The default budget (3000 env steps a seed: 1000 random prefill steps, the 100 warm-up updates of
+IPV, then one update every 5 steps, i.e. ~500 updates; 150-step episodes; evaluations at 2000 and
+3000 steps; three seeds as three parallel one-thread processes) is sized from a measured 2.9 s per
+small-preset update with one torch thread (load ~1 on two cores; the same update took 38 s with
+two threads, so keep ``--threads 1``): estimated ~27 min a seed alone, ~40 min for three
+sharing two cores.
+Updates dominate the cost (an env step is ~11 ms); on a loaded machine the run takes longer.
+
 Without ``--pretrained`` the ``scratch`` variant runs (no pre-trained model needed); with it,
 ``drp`` (or ``--variant``).
 
@@ -119,10 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variant", default=None,
                         help="default: drp with --pretrained, scratch without")
     parser.add_argument("--pretrained", default=None, help="pre-trained folder or shipped name")
-    parser.add_argument("--steps", type=int, default=4000, help="env steps per seed")
+    parser.add_argument("--steps", type=int, default=3000, help="env steps per seed")
     parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1")
-    parser.add_argument("--jobs", type=int, default=1, help="seeds run in parallel processes")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads per process")
+    parser.add_argument("--jobs", type=int, default=3, help="seeds run in parallel processes")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
     parser.add_argument("--prefill", type=int, default=1000, help="random steps first")
     parser.add_argument("--episode-steps", type=int, default=150, help="episode length")
     parser.add_argument("--eval-every", type=int, default=2000, help="env steps between evals")
