@@ -254,13 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module_name, function in EXTERNAL_COMMANDS:
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as err:
-            if err.name != module_name:  # the module exists but one of its imports is missing
-                raise
-            continue  # not written yet: its subcommand is simply absent
-        getattr(module, function)(sub)
+        getattr(importlib.import_module(module_name), function)(sub)
     _add_finetune(sub)
     _add_eval(sub)
     _add_plot(sub)
