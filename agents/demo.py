@@ -22,7 +22,7 @@ from agents.plotting import run_curve
 DEMO_ENV = "DRP/WalkerRun-v0"
 DEMO_PRETRAINED = "drp-small-sim"
 # Budget of the demo, sized for two CPU cores (see the README for the measured time).
-DEMO_STEPS = 2000  # env steps in all, the first 1000 of them random prefill (Table 5, DMCR)
+DEMO_STEPS = 2500  # env steps in all, the first 1000 of them random prefill (Table 5, DMCR)
 DEMO_OVERRIDES: dict[str, Any] = {
     "warmup_updates": 10,  # IPV uses 100; the demo has a few hundred updates in all
     "eval_every": 500,  # env steps between the learning curve's evaluation points (the

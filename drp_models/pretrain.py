@@ -355,7 +355,7 @@ def _model_card(cfg: PretrainConfig, step: int, atomic: Any) -> str:
         "# DRP pre-trained model\n\n"
         "Dual-Attention Encoder (+ MAE decoder) and latent dynamics model (RSSM, conv image\n"
         "encoder/decoder), pre-trained by Algorithm 1 of DRP (CVPR 2026).\n\n"
-        f"- preset: {cfg.preset if cfg.model is None else 'custom'}\n"
+        f"- preset: {cfg.preset} (model config: config.json)\n"
         f"- data: {cfg.data}\n"
         f"- steps: {step} (schedule {cfg.schedule}), batch {cfg.batch_size} x T={cfg.seq_len}\n"
         f"- atomic actions: {atomic}\n\n"
