@@ -140,3 +140,22 @@ def test_unknown_name_lists_shipped_names_and_paths(tmp_path):
         load_pretrained(tmp_path / "empty")
     with pytest.raises(ValueError, match="expects a DRPModel"):
         save_pretrained(torch.nn.Linear(2, 2), tmp_path / "x")
+
+
+def test_shipped_weights_load_by_name_and_run():
+    assert "drp-small-sim" in shipped_names()
+    model = load_pretrained("drp-small-sim", device="cpu")
+    assert model.config == get_preset("small")
+    dae = load_pretrained("drp-small-sim", component="dae", device="cpu")
+    g = torch.Generator().manual_seed(0)
+    b, t, k, p = 1, 4, 16, 16
+    batch = {
+        "atomic_flow": torch.randn(b, t, k, p, p, 2, generator=g),
+        "atomic_coords": torch.rand(b, t, k, 2, generator=g),
+        "atomic_mask": torch.ones(b, t, k),
+    }
+    with torch.no_grad():
+        a_agg = model.aggregate(batch)
+        out = dae(batch["atomic_flow"], batch["atomic_coords"], batch["atomic_mask"])
+    assert a_agg.shape == (b, t, model.config.dae.dim) and torch.isfinite(a_agg).all()
+    torch.testing.assert_close(out.mat, a_agg)
