@@ -24,7 +24,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 BENCHMARKS = ("metaworld", "dmcr")
-PRESETS = ("paper", "small")
+PRESETS = ("paper", "small", "tiny")
 
 
 @dataclass
@@ -144,8 +144,7 @@ class FinetuneConfig:
             raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")
         benchmark = benchmark_of(env_id)
         values: dict[str, Any] = {"benchmark": benchmark, **BENCHMARK_DEFAULTS[benchmark]}
-        if preset == "small":
-            values.update(SMALL_PRESET)
+        values.update(_PRESET_FIELDS[preset])
         values.update(_coerce_overrides(overrides))
         return cls(**values)
 
@@ -175,6 +174,17 @@ SMALL_PRESET: dict[str, Any] = {
     "cnn_depth": 16, "adapter_dim": 200, "adapter_group_dim": 32, "adapter_heads": 4,
     "context_heads": 2, "batch_size": 16, "seq_len": 32,
 }
+
+
+# Smoke-test sizes (tests, CI): every network a few units wide, a batch of 2 short sequences.
+TINY_PRESET: dict[str, Any] = {
+    "deter": 16, "hidden": 16, "stoch": 4, "classes": 4, "cnn_depth": 4,
+    "reward_units": 16, "reward_layers": 1, "actor_units": 16, "actor_layers": 1,
+    "critic_units": 16, "critic_layers": 1, "adapter_dim": 16, "adapter_group_dim": 8,
+    "adapter_heads": 2, "context_heads": 2, "horizon": 3, "batch_size": 2, "seq_len": 4,
+}
+_PRESET_FIELDS: dict[str, dict[str, Any]] = {"paper": {}, "small": SMALL_PRESET,
+                                             "tiny": TINY_PRESET}
 
 
 def benchmark_of(env_id: str) -> str:
@@ -237,5 +247,6 @@ def _coerce_overrides(overrides: dict[str, Any]) -> dict[str, Any]:
     return {k: _coerce(k, kinds[k], v) for k, v in overrides.items()}
 
 
-__all__ = ["BENCHMARKS", "PRESETS", "SMALL_PRESET", "BENCHMARK_DEFAULTS", "FinetuneConfig",
+__all__ = ["BENCHMARKS", "PRESETS", "SMALL_PRESET", "TINY_PRESET", "BENCHMARK_DEFAULTS",
+           "FinetuneConfig",
            "benchmark_of"]

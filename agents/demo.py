@@ -43,6 +43,8 @@ def _learning_curve(
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
     x, y = run_curve(logdir, "eval/score")
+    if len(x) and x[-1] == final[0]:  # the final evaluation (more episodes) replaces it
+        x, y = x[:-1], y[:-1]
     x, y = np.append(x, final[0]), np.append(y, final[1])
     axes[0].plot(x, y, "o-", label="DRP agent (actor mode)")
     tx, ty = run_curve(logdir, "train/return")
@@ -83,6 +85,7 @@ def run_demo(
     seed: int = 0,
     pretrained: str = DEMO_PRETRAINED,
     env_id: str = DEMO_ENV,
+    preset: str = "small",
     **overrides: Any,
 ) -> dict[str, Any]:
     """Fine-tune, evaluate against a random policy, and write ``curve.png`` and ``eval.mp4``.
@@ -91,7 +94,7 @@ def run_demo(
     """
     out = Path(out_dir)
     start = time.time()
-    ft = Finetuner.from_env(env_id, pretrained=pretrained, variant="drp", preset="small",
+    ft = Finetuner.from_env(env_id, pretrained=pretrained, variant="drp", preset=preset,
                             seed=seed, logdir=out / "run", **{**DEMO_OVERRIDES, **overrides})
     ft.train(steps)
     eval_seed = 10_000 + seed  # episodes never seen in training, the same for both policies

@@ -134,6 +134,11 @@ class Finetuner:
         self.device = torch.device(device) if device is not None else default_device()
         self.pretrained_source = pretrained_source
         self.env_kwargs = dict(variant.env_kwargs)
+        if pretrained_model is not None:  # the env extracts the K and P the DAE was trained on
+            dae = pretrained_model.config.dae
+            if not dae.global_flow:
+                self.env_kwargs.setdefault("num_points", dae.num_points)
+            self.env_kwargs.setdefault("patch_size", dae.patch_size)
         torch.manual_seed(self.seed)
         np.random.seed(self.seed)
         # The evaluation env doubles as the check that the env emits what the variant reads.

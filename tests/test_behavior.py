@@ -9,11 +9,6 @@ from agents.config import FinetuneConfig
 from agents.variants import get_variant
 from agents.world_model import WorldModel
 
-TINY = dict(deter=16, hidden=16, stoch=4, classes=4, cnn_depth=4, reward_units=16,
-            reward_layers=1, actor_units=16, actor_layers=1, critic_units=16, critic_layers=1,
-            adapter_dim=16, adapter_group_dim=8, adapter_heads=2, context_heads=2, horizon=3,
-            batch_size=2, seq_len=4)
-
 
 def test_lambda_return_hand_computed():
     reward = torch.tensor([1.0, 2.0, 3.0])
@@ -49,7 +44,7 @@ def test_actor_samples_in_bounds_with_entropy():
 
 def _scratch_setup(seed=0):
     torch.manual_seed(seed)
-    cfg = FinetuneConfig.for_env("DRP/Reach-v0", "small", entropy=0.0, **TINY)
+    cfg = FinetuneConfig.for_env("DRP/Reach-v0", "tiny", entropy=0.0)
     wm = WorldModel(cfg, get_variant("scratch"), action_dim=2)
     ac = ActorCritic(wm.rssm.feature_dim, 2, cfg)
     return cfg, wm, ac

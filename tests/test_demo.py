@@ -10,10 +10,7 @@ from drp_models.config import get_preset
 from drp_models.model import DRPModel
 from drp_models.pretrained import save_pretrained
 
-TINY = dict(deter=16, hidden=16, stoch=4, classes=4, cnn_depth=4, reward_units=16,
-            reward_layers=1, actor_units=16, actor_layers=1, critic_units=16, critic_layers=1,
-            adapter_dim=16, adapter_group_dim=8, adapter_heads=2, context_heads=2, horizon=3,
-            batch_size=2, seq_len=6, replay_capacity=2000, episode_steps=20,
+TINY = dict(preset="tiny", seq_len=6, replay_capacity=2000, episode_steps=20,
             eval_episode_steps=10, prefill=20, eval_every=20, log_every=10, train_every=10,
             warmup_updates=1)
 

@@ -16,10 +16,7 @@ from drp_models.config import get_preset
 from drp_models.model import DRPModel
 from drp_models.pretrained import save_pretrained
 
-TINY = dict(deter=16, hidden=16, stoch=4, classes=4, cnn_depth=4, reward_units=16,
-            reward_layers=1, actor_units=16, actor_layers=1, critic_units=16, critic_layers=1,
-            adapter_dim=16, adapter_group_dim=8, adapter_heads=2, context_heads=2, horizon=2,
-            batch_size=2, seq_len=3)
+TINY = dict(horizon=2, seq_len=3)
 
 
 def model_config_for(name: str):
@@ -51,7 +48,7 @@ def test_every_variant_builds_and_runs_two_updates(name):
     if variant.pretrained:
         model = DRPModel(model_config_for(name))
         check_pretrained_config(variant, model.config)
-    cfg = FinetuneConfig.for_env("DRP/Reach-v0", "small", **TINY)
+    cfg = FinetuneConfig.for_env("DRP/Reach-v0", "tiny", **TINY)
     wm = WorldModel(cfg, variant, 4, model, seed=0)
     ac = ActorCritic(wm.rssm.feature_dim, 4, cfg)
     k = model.config.dae.num_points if model is not None else 16

@@ -12,11 +12,6 @@ from agents.world_model import WorldModel
 from drp_models.config import ImageConfig, get_preset
 from drp_models.model import DRPModel
 
-TINY = dict(deter=16, hidden=16, stoch=4, classes=4, cnn_depth=4, reward_units=16,
-            reward_layers=1, actor_units=16, actor_layers=1, critic_units=16, critic_layers=1,
-            adapter_dim=16, adapter_group_dim=8, adapter_heads=2, context_heads=2, horizon=3,
-            batch_size=2, seq_len=4)
-
 
 def make_batch(b=2, t=4, a=4, k=16, p=16, seed=0):
     rng = np.random.default_rng(seed)
@@ -74,7 +69,7 @@ def test_context_decoder_uses_context_and_drops_tokens_in_training():
 @pytest.fixture(scope="module")
 def drp_world_model():
     torch.manual_seed(0)
-    cfg = FinetuneConfig.for_env("DRP/Reach-v0", "small", **TINY)
+    cfg = FinetuneConfig.for_env("DRP/Reach-v0", "tiny")
     return WorldModel(cfg, get_variant("drp"), 4, DRPModel(get_preset("small")), seed=0)
 
 
@@ -123,7 +118,7 @@ def test_filter_step_shapes(drp_world_model):
 
 def test_scratch_world_model_loss_goes_down():
     torch.manual_seed(0)
-    cfg = FinetuneConfig.for_env("DRP/Reach-v0", "small", model_lr=1e-3, **TINY)
+    cfg = FinetuneConfig.for_env("DRP/Reach-v0", "tiny", model_lr=1e-3)
     wm = WorldModel(cfg, get_variant("scratch"), 4, seed=0)
     batch = make_batch(seed=2)
     # smooth frames (a colour ramp per sequence) instead of noise, so there is something to learn
