@@ -149,14 +149,18 @@ def tsne_figure(
     emb = TSNE(2, perplexity=min(30.0, (n - 1) / 3), random_state=seed, init="pca").fit_transform(
         features
     )
-    fig, ax = plt.subplots(figsize=(5, 4.5))
-    for label in sorted(set(labels)):
+    names = sorted(set(labels))
+    colours = plt.get_cmap("tab20" if len(names) > 10 else "tab10")
+    markers = "os^Dv<>pXP"
+    fig, ax = plt.subplots(figsize=(7.5 if len(names) > 6 else 5, 4.5))
+    for i, label in enumerate(names):
         sel = np.array([lab == label for lab in labels])
-        ax.scatter(emb[sel, 0], emb[sel, 1], s=12, label=label)
+        ax.scatter(emb[sel, 0], emb[sel, 1], s=14, label=label, color=colours(i % colours.N),
+                   marker=markers[(i // colours.N) % len(markers)])
     ax.set_xticks([])
     ax.set_yticks([])
     ax.set_title("t-SNE of recomposed motion representations a^agg (Fig. 14)", fontsize=9)
-    ax.legend(fontsize=6, loc="best", markerscale=1.5)
+    ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0), markerscale=1.3)
     fig.tight_layout()
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
