@@ -2,29 +2,15 @@
 
 import json
 
-import pytest
-import torch
-
 from agents.demo import add_command, run_demo
-from drp_models.config import get_preset
-from drp_models.model import DRPModel
-from drp_models.pretrained import save_pretrained
 
 TINY = dict(preset="tiny", seq_len=6, replay_capacity=2000, episode_steps=20,
             eval_episode_steps=10, prefill=20, eval_every=20, log_every=10, train_every=10,
             warmup_updates=1)
 
 
-@pytest.fixture(scope="module")
-def pretrained(tmp_path_factory):
-    path = tmp_path_factory.mktemp("pretrained") / "small"
-    torch.manual_seed(0)
-    save_pretrained(DRPModel(get_preset("small")), path)
-    return path
-
-
-def test_demo_writes_score_curve_and_video(pretrained, tmp_path):
-    result = run_demo(tmp_path, steps=40, episodes=1, pretrained=str(pretrained), **TINY)
+def test_demo_writes_score_curve_and_video(small_pretrained, tmp_path):
+    result = run_demo(tmp_path, steps=40, episodes=1, pretrained=str(small_pretrained), **TINY)
     assert result["env_steps"] == 40 and result["updates"] >= 2
     for key in ("agent_return", "random_return"):
         assert isinstance(result[key], float)

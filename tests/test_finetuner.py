@@ -15,22 +15,11 @@ from agents.config import FinetuneConfig
 from agents.evaluation import random_policy, run_episodes
 from agents.finetuner import Finetuner
 from drp_models.checkpoint import latest_checkpoint
-from drp_models.config import get_preset
-from drp_models.model import DRPModel
-from drp_models.pretrained import save_pretrained
 from drp_models.runs import read_metrics
 
 TINY = dict(preset="tiny", seq_len=6, replay_capacity=2000, episode_steps=25,
             eval_episode_steps=8, eval_episodes=1, log_every=10, train_every=10,
             warmup_updates=2)
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    path = tmp_path_factory.mktemp("pretrained") / "small"
-    torch.manual_seed(0)
-    save_pretrained(DRPModel(get_preset("small")), path)
-    return path
 
 
 def test_for_env_picks_benchmark_defaults():
@@ -60,9 +49,9 @@ def test_run_episodes_scores_success_rate_for_metaworld():
     assert out["success_rate"] is not None and out["score"] == out["success_rate"]
 
 
-def test_end_to_end_train_evaluate_resume(checkpoint, tmp_path):
+def test_end_to_end_train_evaluate_resume(small_pretrained, tmp_path):
     logdir = tmp_path / "run"
-    ft = Finetuner.from_env("DRP/Reach-v0", pretrained=checkpoint, logdir=logdir, seed=1,
+    ft = Finetuner.from_env("DRP/Reach-v0", pretrained=small_pretrained, logdir=logdir, seed=1,
                             prefill=30, checkpoint_every=40, eval_every=10**6, **TINY)
     assert ft.env_steps == 0 and ft.config.seq_len == 6
     out = ft.train(60, progress=False)
@@ -82,7 +71,7 @@ def test_end_to_end_train_evaluate_resume(checkpoint, tmp_path):
     assert latest_checkpoint(logdir).name == "step-000000060.pt"
     ft.close()
 
-    again = Finetuner.from_env("DRP/Reach-v0", pretrained=checkpoint, logdir=logdir)
+    again = Finetuner.from_env("DRP/Reach-v0", pretrained=small_pretrained, logdir=logdir)
     assert (again.env_steps, again.updates, again.episodes) == (60, 5, 2)
     assert len(again.replay) == 63 and again.config.seq_len == 6
     for a, b in zip(ft.behavior.actor.parameters(), again.behavior.actor.parameters(),
@@ -100,17 +89,17 @@ def test_end_to_end_train_evaluate_resume(checkpoint, tmp_path):
         viewer.save()
     viewer.close()
     with pytest.raises(ValueError, match="holds a run of"):
-        Finetuner.from_env("DRP/Reach-v0", pretrained=checkpoint, logdir=logdir,
+        Finetuner.from_env("DRP/Reach-v0", pretrained=small_pretrained, logdir=logdir,
                            variant="mlp-adapter")
 
 
-def test_resume_after_a_real_kill(checkpoint, tmp_path):
+def test_resume_after_a_real_kill(small_pretrained, tmp_path):
     logdir = tmp_path / "killed"
     overrides = {**TINY, "prefill": 1000, "checkpoint_every": 15, "eval_every": 10**6}
     script = (
         "import torch; torch.set_num_threads(1)\n"
         "from agents.finetuner import Finetuner\n"
-        f"ft = Finetuner.from_env('DRP/Reach-v0', pretrained={str(checkpoint)!r}, "
+        f"ft = Finetuner.from_env('DRP/Reach-v0', pretrained={str(small_pretrained)!r}, "
         f"logdir={str(logdir)!r}, seed=1, **{overrides!r})\n"
         "ft.train(10**6, progress=False)\n"
     )
@@ -132,7 +121,7 @@ def test_resume_after_a_real_kill(checkpoint, tmp_path):
             proc.kill()
     found = latest_checkpoint(logdir)
     step = int(found.stem.split("-")[1])
-    ft = Finetuner.from_env("DRP/Reach-v0", pretrained=checkpoint, logdir=logdir)
+    ft = Finetuner.from_env("DRP/Reach-v0", pretrained=small_pretrained, logdir=logdir)
     assert ft.env_steps == step >= 30 and step % 15 == 0
     # every step + the first reset + the reset after each episode that ended before the last step
     assert len(ft.replay) == step + 1 + (step - 1) // 25

@@ -9,14 +9,6 @@ from stable_baselines3 import SAC
 import drp_envs  # noqa: F401  (registers the DRP/* ids)
 from agents.sb3 import DRPFeaturesExtractor
 from drp_models.config import get_preset
-from drp_models.model import DRPModel
-from drp_models.pretrained import save_pretrained
-
-
-@pytest.fixture(scope="module")
-def pretrained_dir(tmp_path_factory):
-    torch.manual_seed(0)
-    return save_pretrained(DRPModel(get_preset("small")), tmp_path_factory.mktemp("pre") / "m")
 
 
 @pytest.fixture(scope="module")
@@ -26,9 +18,9 @@ def env():
     env.close()
 
 
-def test_output_shape_channels_last_and_first(env, pretrained_dir):
+def test_output_shape_channels_last_and_first(env, small_pretrained):
     cfg = get_preset("small")
-    extractor = DRPFeaturesExtractor(env.observation_space, pretrained_dir)
+    extractor = DRPFeaturesExtractor(env.observation_space, small_pretrained)
     assert extractor.features_dim == 32 * cfg.image.cnn_depth + cfg.dae.dim
     obs, _ = env.reset(seed=0)
     for _ in range(2):
@@ -41,10 +33,10 @@ def test_output_shape_channels_last_and_first(env, pretrained_dir):
     torch.testing.assert_close(extractor(transposed), out)
     with pytest.raises(ValueError, match="atomic"):
         DRPFeaturesExtractor(gym.spaces.Dict({"pixels": env.observation_space["pixels"]}),
-                             pretrained_dir)
+                             small_pretrained)
 
 
-def test_sac_trains_a_few_steps_with_frozen_extractor(env, pretrained_dir):
+def test_sac_trains_a_few_steps_with_frozen_extractor(env, small_pretrained):
     model = SAC(
         "MultiInputPolicy",
         env,
@@ -57,7 +49,7 @@ def test_sac_trains_a_few_steps_with_frozen_extractor(env, pretrained_dir):
         device="cpu",
         policy_kwargs=dict(
             features_extractor_class=DRPFeaturesExtractor,
-            features_extractor_kwargs=dict(pretrained=pretrained_dir),
+            features_extractor_kwargs=dict(pretrained=small_pretrained),
             net_arch=[32, 32],
         ),
     )

@@ -14,7 +14,6 @@ from agents.variants import VARIANTS, check_pretrained_config, get_variant
 from agents.world_model import WorldModel
 from drp_models.config import get_preset
 from drp_models.model import DRPModel
-from drp_models.pretrained import save_pretrained
 
 TINY = dict(horizon=2, seq_len=3)
 
@@ -80,17 +79,9 @@ def test_config_mismatch_messages():
         check_pretrained_config(get_variant("drp"), model_config_for("no-inter"))
 
 
-@pytest.fixture(scope="module")
-def small_checkpoint(tmp_path_factory):
-    path = tmp_path_factory.mktemp("pre") / "small"
-    torch.manual_seed(0)
-    save_pretrained(DRPModel(get_preset("small")), path)
-    return path
-
-
-def test_incompatible_or_foreign_checkpoint_fails_before_training(small_checkpoint, tmp_path):
+def test_incompatible_or_foreign_checkpoint_fails_before_training(small_pretrained, tmp_path):
     with pytest.raises(ValueError, match="does not match variant 'no-intra'"):
-        Finetuner.from_env("DRP/Reach-v0", pretrained=small_checkpoint, variant="no-intra")
+        Finetuner.from_env("DRP/Reach-v0", pretrained=small_pretrained, variant="no-intra")
     (tmp_path / "junk").mkdir()
     with pytest.raises(ValueError, match="not a DRP pre-trained checkpoint"):
         Finetuner.from_env("DRP/Reach-v0", pretrained=tmp_path / "junk")
@@ -106,11 +97,11 @@ def _pixels_only(**kwargs):
     return gym.wrappers.FilterObservation(gym.make("DRP/Reach-v0", **kwargs), ["pixels"])
 
 
-def test_env_without_atomic_observations_fails_before_training(small_checkpoint):
+def test_env_without_atomic_observations_fails_before_training(small_pretrained):
     if "AgentsTest/PixelsOnly-v0" not in gym.registry:
         gym.register("AgentsTest/PixelsOnly-v0", entry_point=_pixels_only)
     with pytest.raises(ValueError, match="needs atomic-action observations"):
-        Finetuner.from_env("AgentsTest/PixelsOnly-v0", pretrained=small_checkpoint)
+        Finetuner.from_env("AgentsTest/PixelsOnly-v0", pretrained=small_pretrained)
     with pytest.raises(ValueError, match="Dict observations with 'pixels'"):
         Finetuner.from_env("CartPole-v1", variant="scratch")
     with pytest.raises(ValueError, match="cannot make environment"):
