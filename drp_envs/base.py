@@ -127,9 +127,7 @@ class DRPEnv(gym.Env):
             raise ValueError(f"action contains NaN or inf: {arr}; expected {space}")
         return np.clip(arr, space.low, space.high).astype(space.dtype)
 
-    def step(
-        self, action: Any
-    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+    def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         if self._frame is None:
             raise RuntimeError("call reset() before step()")
         clipped = self.check_action(action)

@@ -46,8 +46,14 @@ def register_envs() -> None:
                 max_episode_steps=METAWORLD_EPISODE_STEPS,
             )
     if "DRP/DMC-v0" not in gym.registry:
-        gym.register("DRP/DMC-v0", entry_point="drp_envs.dmc:DMCRemasteredEnv",
-                     max_episode_steps=DMCR_EPISODE_STEPS)
+        gym.register(
+            "DRP/DMC-v0",
+            entry_point="drp_envs.dmc:DMCRemasteredEnv",
+            max_episode_steps=DMCR_EPISODE_STEPS,
+        )
     if "DRP/MetaWorld-v0" not in gym.registry:
-        gym.register("DRP/MetaWorld-v0", entry_point="drp_envs.metaworld:MetaWorldEnv",
-                     max_episode_steps=METAWORLD_EPISODE_STEPS)
+        gym.register(
+            "DRP/MetaWorld-v0",
+            entry_point="drp_envs.metaworld:MetaWorldEnv",
+            max_episode_steps=METAWORLD_EPISODE_STEPS,
+        )

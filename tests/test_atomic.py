@@ -12,6 +12,7 @@ from drp_envs.atomic import (
     ATOMIC_KEYS,
     AtomicActionExtractor,
     AtomicConfig,
+    DISFlow,
     MotionForeground,
     draw_clip,
     draw_keypoints,
@@ -133,10 +134,10 @@ def test_coords_are_positions_in_the_previous_frame_inside_its_foreground():
 
 
 def test_points_keep_their_distance_and_stay_in_a_featureless_foreground():
-    frames = np.full((2, S, S, 3), 90, np.uint8)  # no texture: no good features at all
+    frames = np.full((2, S, S, 3), 90, np.uint8)  # no texture at all
     frames[:, 10:40, 10:40] = 200
     fg = np.zeros((S, S), bool)
-    fg[14:36, 14:36] = True  # flat inside: points come from random foreground pixels
+    fg[14:36, 14:36] = True
     cfg = AtomicConfig(min_distance=4.0)
     tokens = extract_clip(frames, foreground=np.stack([fg, fg]), config=cfg, seed=0)
     valid = tokens["atomic_mask"][1] > 0
@@ -297,15 +298,14 @@ def test_bad_frames_and_masks_raise_value_error():
         ("motion_window", 1),
         ("min_motion_std", -0.1),
         ("min_distance", -1.0),
-        ("feature_quality", 0.0),
-        ("feature_quality", 1.5),
-        ("candidate_factor", 0),
         ("lk_window", 8),
         ("lk_levels", -1),
-        ("fb_max_error", 0.0),
+        ("track_max_error", 0.0),
         ("foreground_min_flow", -1.0),
         ("foreground_kernel", 0),
         ("dis_preset", "slow"),
+        ("dis_refinement", -1),
+        ("dis_patch_stride", 0),
     ],
 )
 def test_bad_config_values_raise_value_error(field, value):
@@ -349,3 +349,43 @@ def test_a_copied_extractor_continues_identically():
         a, b = ext.step(frame, foreground=CENTRE), twin.step(frame, foreground=CENTRE)
         for key in ATOMIC_KEYS:
             np.testing.assert_array_equal(a[key], b[key])
+
+
+class ConstantFlow:
+    """A flow model that reports the same displacement everywhere, right or wrong."""
+
+    def __init__(self, dx: float, dy: float) -> None:
+        self.value = np.array([dx, dy], np.float32)
+
+    def __call__(self, prev_rgb: np.ndarray, next_rgb: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(self.value, (S, S, 2)).copy()
+
+
+@pytest.mark.parametrize(
+    ("reported", "kept"), [((2.0, 0.0), True), ((2.5, 0.5), True), ((-2.0, 0.0), False)]
+)
+def test_points_whose_tracked_motion_disagrees_with_the_flow_are_dropped(reported, kept):
+    # The texture truly moves 2 px right a step; Lucas-Kanade sees that. A flow model that
+    # agrees (within track_max_error = 2 px) keeps the points; one that says "left" loses them.
+    frames = shifted_frames(5, 2.0, 0.0)
+    masks = np.zeros((5, S, S), bool)
+    for t in range(5):
+        masks[t, 16:48, 12 + 2 * t : 40 + 2 * t] = True  # the foreground moves with the texture
+    ext = AtomicActionExtractor(AtomicConfig(min_motion_std=0.0), flow=ConstantFlow(*reported))
+    ext.reset(frames[0], foreground=masks[0], seed=0)
+    ext.step(frames[1], foreground=masks[1])
+    for t in range(2, 5):
+        ext.step(frames[t], foreground=masks[t])
+        assert ext.tracker.resampled.sum() == (0 if kept else 16)
+
+
+def test_dis_flow_options_are_applied_checked_and_survive_pickling():
+    frames = shifted_frames(2, 1.0, 0.0)
+    default = DISFlow("medium")
+    fast = DISFlow("medium", refinement=0, patch_stride=4)
+    assert not np.array_equal(default(frames[0], frames[1]), fast(frames[0], frames[1]))
+    again = pickle.loads(pickle.dumps(fast))
+    np.testing.assert_array_equal(again(frames[0], frames[1]), fast(frames[0], frames[1]))
+    for kwargs in ({"refinement": -1}, {"patch_stride": 0}, {"refinement": 1.5}):
+        with pytest.raises(ValueError, match=next(iter(kwargs))):
+            DISFlow("medium", **kwargs)

@@ -43,16 +43,13 @@ class AtomicConfig:
             standard deviation (sqrt(var x + var y), pixels) below this is dropped and resampled
             ("points with low temporal motion variance are filtered out"). 0 disables the test.
         min_distance: minimum distance in pixels between a newly sampled point and every other
-            point (also ``minDistance`` of ``cv2.goodFeaturesToTrack``).
-        feature_quality: ``qualityLevel`` of ``cv2.goodFeaturesToTrack`` (relative to the best
-            corner's score); weaker foreground pixels are sampled at random when too few
-            features pass.
-        candidate_factor: good features looked for per missing point; the points kept are a
-            seeded random draw among them, so the seed changes the point set.
+            point (relaxed for the rest when the foreground is too small for K such points).
         lk_window: side of the pyramidal Lucas-Kanade search window (odd, pixels).
         lk_levels: pyramid levels of Lucas-Kanade above the base image.
-        fb_max_error: largest forward-backward tracking error (pixels) of a kept point
-            (2 px: on 64 x 64 walker-run frames 1 px dropped 4.3 points a step, 2 px 3.1).
+        track_max_error: largest disagreement (pixels) between a point's Lucas-Kanade
+            displacement and the dense flow at its position; a point beyond it is dropped (the
+            two estimates are independent, so this check costs one lookup where a
+            forward-backward Lucas-Kanade pass would cost a second tracking call).
         foreground_min_flow: motion foreground (videos): smallest flow magnitude (pixels,
             after removing the median flow of the frame) that can count as moving; the
             adaptive (Otsu) threshold never goes below it.
@@ -60,6 +57,15 @@ class AtomicConfig:
             foreground (opening removes specks, then closing fills holes); 1 disables it.
         dis_preset: ``"ultrafast"``, ``"fast"`` or ``"medium"``: the preset of the default
             ``cv2.DISOpticalFlow`` (medium is the most accurate and, at 64 x 64, the fastest).
+        dis_refinement: variational refinement iterations of the default DIS flow, replacing
+            the preset's own (5 for medium); 0 skips the refinement, which at 64 x 64 costs
+            40% of the flow's time.
+        dis_patch_stride: patch stride of the default DIS flow, replacing the preset's own (3
+            for medium). Measured on 300 random-action frames of each DMC task (photometric
+            error of the backward-warped next frame on the foreground, grey levels; time a
+            pair, one core): stock medium 20.4 / 12.1 / 7.7 at 0.27 ms; refinement 0 19.2 /
+            12.1 / 7.5 at 0.15 ms; refinement 0 and stride 4 19.7 / 12.6 / 7.5 at 0.10 ms
+            (walker / hopper / cheetah; zero flow scores 26.4 / 13.0 / 8.9).
     """
 
     num_points: int = 16
@@ -69,14 +75,14 @@ class AtomicConfig:
     motion_window: int = 8
     min_motion_std: float = 0.2
     min_distance: float = 3.0
-    feature_quality: float = 0.01
-    candidate_factor: int = 3
     lk_window: int = 9
-    lk_levels: int = 2
-    fb_max_error: float = 2.0
+    lk_levels: int = 1
+    track_max_error: float = 2.0
     foreground_min_flow: float = 0.5
     foreground_kernel: int = 3
     dis_preset: Literal["ultrafast", "fast", "medium"] = "medium"
+    dis_refinement: int = 0
+    dis_patch_stride: int = 4
 
     def __post_init__(self) -> None:
         _check_int("num_points", self.num_points, 1)
@@ -92,17 +98,11 @@ class AtomicConfig:
         _check_int("motion_window", self.motion_window, 2)
         _check_float("min_motion_std", self.min_motion_std, 0.0)
         _check_float("min_distance", self.min_distance, 0.0)
-        _check_float("feature_quality", self.feature_quality, 0.0, strict=True)
-        if self.feature_quality > 1.0:
-            raise ValueError(
-                f"AtomicConfig.feature_quality must be in (0, 1], got {self.feature_quality!r}"
-            )
-        _check_int("candidate_factor", self.candidate_factor, 1)
         _check_int("lk_window", self.lk_window, 3)
         if self.lk_window % 2 == 0:
             raise ValueError(f"AtomicConfig.lk_window must be odd, got {self.lk_window}")
         _check_int("lk_levels", self.lk_levels, 0)
-        _check_float("fb_max_error", self.fb_max_error, 0.0, strict=True)
+        _check_float("track_max_error", self.track_max_error, 0.0, strict=True)
         _check_float("foreground_min_flow", self.foreground_min_flow, 0.0)
         _check_int("foreground_kernel", self.foreground_kernel, 1)
         if self.dis_preset not in ("ultrafast", "fast", "medium"):
@@ -110,6 +110,8 @@ class AtomicConfig:
                 "AtomicConfig.dis_preset must be 'ultrafast', 'fast' or 'medium', "
                 f"got {self.dis_preset!r}"
             )
+        _check_int("dis_refinement", self.dis_refinement, 0)
+        _check_int("dis_patch_stride", self.dis_patch_stride, 1)
 
     @property
     def tokens_per_frame(self) -> int:

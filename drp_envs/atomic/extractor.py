@@ -80,6 +80,9 @@ class AtomicActionExtractor:
         flow: dense flow model (default :class:`DISFlow`).
         foreground: model for frames given without a mask (default :class:`MotionForeground`).
         tracker: point tracker (default :class:`LKTracker`); unused in global mode.
+        opencv_threads: if not None, ``cv2.setNumThreads(opencv_threads)`` (process-wide). The
+            default 1: on 64 x 64 frames OpenCV's thread pool only adds hand-off cost (about
+            0.1 ms a DMC step here), and RL runs parallelize over environments instead.
 
     Example::
 
@@ -95,11 +98,14 @@ class AtomicActionExtractor:
         flow: FlowEstimator | None = None,
         foreground: Foreground | None = None,
         tracker: PointTracker | None = None,
+        opencv_threads: int | None = 1,
     ) -> None:
+        if opencv_threads is not None:
+            cv2.setNumThreads(opencv_threads)
         self.config = cfg = config or AtomicConfig()
         if not isinstance(cfg, AtomicConfig):
             raise ValueError(f"config must be an AtomicConfig, got {type(cfg).__name__}")
-        self.flow = flow or DISFlow(cfg.dis_preset)
+        self.flow = flow or DISFlow(cfg.dis_preset, cfg.dis_refinement, cfg.dis_patch_stride)
         self.foreground = foreground or MotionForeground(
             cfg.foreground_min_flow, cfg.foreground_kernel
         )
@@ -162,7 +168,9 @@ class AtomicActionExtractor:
                 f"flow estimator {type(self.flow).__name__} must return [{s}, {s}, 2], "
                 f"got {getattr(flow, 'shape', type(flow).__name__)}"
             )
-        flow = np.clip(flow, -s, s, dtype=np.float32)
+        flow = flow if flow.dtype == np.float32 else flow.astype(np.float32)
+        np.minimum(flow, s, out=flow)  # clip to [-s, s] in place (np.clip's wrapper is slow)
+        np.maximum(flow, -s, out=flow)
         self.last_flow = flow
         if cfg.mode == "global":
             tokens = self._global_tokens(flow)
@@ -172,7 +180,7 @@ class AtomicActionExtractor:
                 fg = self.foreground(prev, frame, flow)
             positions, valid = self.tracker.select(prev, fg)
             tokens = self._local_tokens(flow, positions, valid)
-            self.tracker.advance(prev, frame)
+            self.tracker.advance(prev, frame, flow)
         self._prev_frame = frame.copy()
         self._prev_foreground = None if fg_next is None else fg_next.copy()
         return tokens
@@ -184,17 +192,16 @@ class AtomicActionExtractor:
         s = cfg.image_size
         b = self._before
         self._padded[b : b + s, b : b + s] = flow
-        centre = np.clip(np.rint(positions).astype(np.intp), 0, s - 1)
+        # A tracker keeps its points inside the frame; clip anyway (a custom one may not).
+        positions = np.minimum(np.maximum(positions, 0), s - 1, dtype=np.float32)
+        centre = (positions + 0.5).astype(np.intp)
         keep = valid.astype(np.float32)
         windows = self._windows[centre[:, 1], centre[:, 0]].transpose(0, 2, 3, 1)
         patches = np.empty((len(keep), cfg.patch_size, cfg.patch_size, 2), np.float32)
         np.multiply(windows, keep[:, None, None, None], out=patches)
-        coords = np.clip(positions / np.float32(s - 1), 0.0, 1.0) * keep[:, None]
-        return {
-            "atomic_flow": patches,
-            "atomic_coords": coords.astype(np.float32, copy=False),
-            "atomic_mask": keep,
-        }
+        coords = positions * np.float32(1.0 / (s - 1))
+        coords *= keep[:, None]
+        return {"atomic_flow": patches, "atomic_coords": coords, "atomic_mask": keep}
 
     def _global_tokens(self, flow: np.ndarray) -> dict[str, np.ndarray]:
         p, s = self.config.patch_size, self.config.image_size

@@ -18,30 +18,46 @@ class FlowEstimator(Protocol):
     """Anything that maps two uint8 RGB frames [H, W, 3] to their flow float32 [H, W, 2].
 
     ``flow[y, x] = (dx, dy)``: the pixel at (x, y) of ``prev_rgb`` moves to
-    (x + dx, y + dy) in ``next_rgb``, in pixels.
+    (x + dx, y + dy) in ``next_rgb``, in pixels. Return a new array each call: the extractor
+    clips it in place.
     """
 
     def __call__(self, prev_rgb: np.ndarray, next_rgb: np.ndarray) -> np.ndarray: ...
 
 
 class DISFlow:
-    """OpenCV's Dense Inverse Search flow on grayscale (~0.4 ms a pair at 64 x 64, one core).
+    """OpenCV's Dense Inverse Search flow on grayscale (~0.1 ms a pair at 64 x 64, one core).
 
     Args:
         preset: ``"ultrafast"``, ``"fast"`` or ``"medium"``.
+        refinement: variational refinement iterations replacing the preset's own; None keeps
+            the preset's (5 for medium, about 0.1 ms more a pair at 64 x 64).
+        patch_stride: patch stride replacing the preset's own (3 for medium); None keeps it.
     """
 
-    def __init__(self, preset: str = "medium") -> None:
+    def __init__(
+        self, preset: str = "medium", refinement: int | None = None, patch_stride: int | None = None
+    ) -> None:
         if preset not in _DIS_PRESETS:
             raise ValueError(f"DISFlow preset must be one of {tuple(_DIS_PRESETS)}, got {preset!r}")
-        self.preset = preset
+        for name, value, low in (("refinement", refinement, 0), ("patch_stride", patch_stride, 1)):
+            if value is not None and (
+                isinstance(value, bool) or not isinstance(value, int) or value < low
+            ):
+                raise ValueError(f"DISFlow {name} must be an int >= {low} or None, got {value!r}")
+        self.preset, self.refinement, self.patch_stride = preset, refinement, patch_stride
         self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[preset])
+        if refinement is not None:
+            self._dis.setVariationalRefinementIterations(refinement)
+        if patch_stride is not None:
+            self._dis.setPatchStride(patch_stride)
 
     def __getstate__(self) -> dict:
-        return {"preset": self.preset}  # the OpenCV object does not pickle; it holds no state
+        # The OpenCV object does not pickle; it holds no state between calls.
+        return {"preset": self.preset, "refinement": self.refinement, "stride": self.patch_stride}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["preset"])
+        self.__init__(state["preset"], state.get("refinement"), state.get("stride"))
 
     def __call__(self, prev_rgb: np.ndarray, next_rgb: np.ndarray) -> np.ndarray:
         prev_gray = cv2.cvtColor(prev_rgb, cv2.COLOR_RGB2GRAY)

@@ -3,13 +3,16 @@
 Each of the K slots holds one trajectory: a slot keeps its point while the point is tracked,
 stays in the foreground and keeps moving, so the token index of a slot follows one local motion
 over time (the DAE's inter-frame attention runs along it). A point is dropped when Lucas-Kanade
-loses it (status 0, outside the frame, forward-backward error too high), when it leaves the
+loses it (status 0, outside the frame, or its displacement disagrees with the dense flow by
+more than ``track_max_error``), when it leaves the
 foreground, or when its positions over ``motion_window`` frames vary too little; the free slot
 is refilled in the same call, inside the foreground.
 
-Sampling: good features (``cv2.goodFeaturesToTrack`` with the foreground as mask, at least
-``min_distance`` from the other points), a seeded random draw among them; if the foreground has
-too few features, random foreground pixels (still ``min_distance`` apart, then at any distance).
+Sampling: random foreground pixels (a seeded draw), at least ``min_distance`` from the other
+points and each other, then at any distance if the foreground is too small for that. Corners
+(``cv2.goodFeaturesToTrack``) were tried first: on 64 x 64 walker-run frames they were tracked no
+longer than random foreground pixels (2.6 against 2.8 steps on average) and cost more (a flow
+patch of P = 16 covers a quarter of the frame, so where in the limb the point sits matters little).
 An empty foreground gives no points: the slots stay masked (atomic_mask 0) rather than falling
 back to the background, whose motion is not the agent's.
 """
@@ -28,7 +31,7 @@ class PointTracker(Protocol):
     """Keeps K point slots on the foreground of a frame sequence.
 
     Call order per transition: ``select(frame_t, foreground_t)`` then
-    ``advance(frame_t, frame_t+1)``.
+    ``advance(frame_t, frame_t+1, flow_t)``.
     """
 
     def reset(self, rng: np.random.Generator) -> None:
@@ -40,12 +43,15 @@ class PointTracker(Protocol):
         Returns positions float32 [K, 2] ((x, y) pixels in ``frame``) and valid bool [K].
         """
 
-    def advance(self, frame: np.ndarray, next_frame: np.ndarray) -> None:
-        """Move the selected points from ``frame`` to ``next_frame``."""
+    def advance(self, frame: np.ndarray, next_frame: np.ndarray, flow: np.ndarray) -> None:
+        """Move the selected points from ``frame`` to ``next_frame``.
+
+        ``flow`` is the dense flow ``frame -> next_frame`` (float32 [H, W, 2]), for checks.
+        """
 
 
 class LKTracker:
-    """Good features + pyramidal Lucas-Kanade with forward-backward check and resampling.
+    """Good features + pyramidal Lucas-Kanade, checked against the dense flow, with resampling.
 
     Args:
         config: the extractor's configuration (K, window, thresholds).
@@ -85,10 +91,10 @@ class LKTracker:
         self._tick = 0
 
     def select(self, frame: np.ndarray, foreground: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        size = self.config.image_size
         valid = self._valid
-        # Left the foreground?
-        ix = np.clip(np.rint(self._pos).astype(np.intp), 0, size - 1)
+        # Left the foreground? (Every position lies in [0, image_size - 1]: sampled pixels, and
+        # Lucas-Kanade moves that leave the frame are rejected; so rounding stays in the frame.)
+        ix = (self._pos + 0.5).astype(np.intp)
         valid &= foreground[ix[:, 1], ix[:, 0]]
         # Record the positions; judge the motion of points tracked a full window.
         slot = self._tick % self.config.motion_window
@@ -97,14 +103,14 @@ class LKTracker:
         if self.config.min_motion_std > 0:
             judged = valid & (self._age >= self.config.motion_window)
             if judged.any():
-                motion_std = np.sqrt(self._history.var(axis=0).sum(axis=1))
+                spread = self._history.var(axis=0)
+                motion_std = np.sqrt(spread[:, 0] + spread[:, 1])
                 valid &= ~(judged & (motion_std < self.config.min_motion_std))
         # Refill free slots.
         self._resampled = ~valid
         free = np.flatnonzero(~valid)
         if free.size:
-            gray = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
-            new = self._sample(gray, foreground, free.size, self._pos[valid])
+            new = self._sample(foreground, free.size, self._pos[valid])
             filled = free[: len(new)]
             self._pos[filled] = new
             valid[filled] = True
@@ -114,91 +120,81 @@ class LKTracker:
         self._tick += 1
         return self._pos.copy(), valid.copy()
 
-    def advance(self, frame: np.ndarray, next_frame: np.ndarray) -> None:
+    def advance(self, frame: np.ndarray, next_frame: np.ndarray, flow: np.ndarray) -> None:
         idx = np.flatnonzero(self._valid)
         if idx.size == 0:
             return
         g0 = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
         g1 = cv2.cvtColor(next_frame, cv2.COLOR_RGB2GRAY)
-        p0 = self._pos[idx].reshape(-1, 1, 2)
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, **self._lk_params)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, None, **self._lk_params)
-        p1, back = p1.reshape(-1, 2), back.reshape(-1, 2)
-        fb_error = np.sqrt(((back - p0.reshape(-1, 2)) ** 2).sum(axis=1))
-        limit = self.config.image_size - 1
-        inside = np.all((p1 >= 0) & (p1 <= limit), axis=1)
-        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb_error <= self.config.fb_max_error)
-        ok &= inside & np.isfinite(p1).all(axis=1)
-        self._pos[idx] = np.where(ok[:, None], p1, self._pos[idx])
+        p0 = self._pos[idx]
+        p1, status, _ = cv2.calcOpticalFlowPyrLK(
+            g0, g1, p0.reshape(-1, 1, 2), None, **self._lk_params
+        )
+        p1 = p1.reshape(-1, 2)
+        # Cross-check against the dense flow at the point's pixel (two independent estimates).
+        half = 0.5 * (self.config.image_size - 1)
+        px = (p0 + 0.5).astype(np.intp)
+        error = p1 - p0
+        error -= flow[px[:, 1], px[:, 0]]
+        ok = error[:, 0] ** 2 + error[:, 1] ** 2 <= self.config.track_max_error**2
+        ok &= status.ravel() == 1
+        inside = np.abs(p1 - half) <= half  # False for NaN too
+        ok &= inside[:, 0] & inside[:, 1]
+        self._pos[idx] = np.where(ok[:, None], p1, p0)
         self._valid[idx] = ok
 
-    def _sample(
-        self, gray: np.ndarray, foreground: np.ndarray, count: int, existing: np.ndarray
-    ) -> np.ndarray:
-        """Up to ``count`` new (x, y) points in ``foreground``, away from ``existing``."""
-        cfg = self.config
-        fg = foreground.astype(np.uint8)
-        if not fg.any():
-            return np.zeros((0, 2), np.float32)
-        # The strongest corners may sit next to the existing points: ask for enough of them.
-        corners = cv2.goodFeaturesToTrack(
-            gray,
-            maxCorners=count * cfg.candidate_factor + len(existing),
-            qualityLevel=cfg.feature_quality,
-            minDistance=cfg.min_distance,
-            mask=fg,
-        )
-        chosen = np.zeros((0, 2), np.float32)
-        if corners is not None:
-            corners = corners.reshape(-1, 2).astype(np.float32)
-            corners = corners[_far_from(corners, existing, cfg.min_distance)]
-            if len(corners) > count:
-                corners = corners[self._rng.choice(len(corners), count, replace=False)]
-            chosen = corners
-        # Too few features: random foreground pixels, min_distance apart, then merely distinct.
-        for min_distance in (cfg.min_distance, 0.0):
-            if len(chosen) < count:
-                taken = np.concatenate([existing, chosen])
-                extra = self._random_pixels(fg, count - len(chosen), taken, min_distance)
-                chosen = np.concatenate([chosen, extra])
-        return chosen
+    def _sample(self, foreground: np.ndarray, count: int, existing: np.ndarray) -> np.ndarray:
+        """Up to ``count`` new (x, y) points: random pixels of ``foreground``.
 
-    def _random_pixels(
-        self, mask: np.ndarray, count: int, taken: np.ndarray, min_distance: float
-    ) -> np.ndarray:
-        """Random distinct pixels of ``mask``, ``min_distance`` from ``taken`` and each other.
-
-        Greedy over a seeded random order of the pixels: a pixel is kept if it is far enough
-        from every pixel kept before it. The order is scanned in blocks (the result is that of
-        one full scan) so that the usual case touches only a few dozen pixels.
+        Greedy over a seeded random order of the foreground pixels: a pixel is kept if it is at
+        least ``min_distance`` from ``existing`` and from every pixel kept before it; if that
+        leaves too few, a second pass keeps pixels more than half a pixel from all of them.
         """
-        rows, cols = np.nonzero(mask)
-        cand = np.stack([cols, rows], axis=1).astype(np.float32)
-        cand = cand[self._rng.permutation(len(cand))]
-        min_d2 = max(min_distance, 0.5) ** 2
-        picked = np.zeros((0, 2), np.float32)
-        block = max(32, 8 * count)
-        for start in range(0, len(cand), block):
-            part = cand[start : start + block]
-            part = part[_far_from(part, np.concatenate([taken, picked]), min_distance)]
-            if len(part) == 0:
-                continue
-            far = ((part[:, None, :] - part[None, :, :]) ** 2).sum(axis=-1) >= min_d2
-            alive = np.ones(len(part), bool)
-            keep = []
-            while len(picked) + len(keep) < count and alive.any():
-                i = int(np.argmax(alive))
-                keep.append(i)
-                alive &= far[i]
-            picked = np.concatenate([picked, part[keep]])
-            if len(picked) >= count:
+        pixels = np.flatnonzero(foreground)
+        if pixels.size == 0:
+            return np.zeros((0, 2), np.float32)
+        pixels = pixels[self._rng.permutation(pixels.size)]
+        size = self.config.image_size
+        x, y = (pixels % size).astype(np.float32), (pixels // size).astype(np.float32)
+        kept = np.zeros(0, np.intp)
+        for min_distance in (self.config.min_distance, 0.0):
+            taken = np.concatenate([existing, np.stack([x[kept], y[kept]], axis=1)])
+            more = _greedy_far(x, y, count - len(kept), taken, max(min_distance, 0.5))
+            kept = np.concatenate([kept, more])
+            if len(kept) == count:
                 break
-        return picked
+        points = np.empty((len(kept), 2), np.float32)
+        points[:, 0], points[:, 1] = x[kept], y[kept]
+        return points
 
 
-def _far_from(points: np.ndarray, others: np.ndarray, min_distance: float) -> np.ndarray:
-    """bool [N]: which ``points`` are at least ``min_distance`` (and > 0.5 px) from ``others``."""
-    if len(others) == 0:
-        return np.ones(len(points), bool)
-    d2 = ((points[:, None, :] - others[None, :, :]) ** 2).sum(axis=-1).min(axis=1)
-    return d2 >= max(min_distance, 0.5) ** 2
+def _greedy_far(
+    x: np.ndarray, y: np.ndarray, count: int, taken: np.ndarray, min_distance: float
+) -> np.ndarray:
+    """Indices of the first ``count`` candidates (x, y), in order, that are at least
+    ``min_distance`` from ``taken`` [N, 2] and from each other (x and y kept apart: numpy
+    reductions over a length-2 axis are slow). The candidates are scanned in blocks, with the
+    result of one full scan, so that the usual case touches a few dozen of them."""
+    min_d2 = min_distance**2
+    kept: list[int] = []
+    tx, ty = taken[:, 0], taken[:, 1]
+    block = 4 * count + 16
+    for start in range(0, len(x), block):
+        bx, by = x[start : start + block], y[start : start + block]
+        alive = np.ones(len(bx), bool)
+        if len(tx):
+            dx, dy = bx[:, None] - tx[None, :], by[:, None] - ty[None, :]
+            alive &= (dx * dx + dy * dy).min(axis=1) >= min_d2
+        dx, dy = bx[:, None] - bx[None, :], by[:, None] - by[None, :]
+        far = dx * dx + dy * dy >= min_d2
+        first = len(kept)
+        while len(kept) < count:
+            j = int(np.argmax(alive))  # the first alive candidate (0 if none is)
+            if not alive[j]:
+                break
+            kept.append(start + j)
+            alive &= far[j]
+        if len(kept) == count:
+            break
+        tx, ty = np.concatenate([tx, x[kept[first:]]]), np.concatenate([ty, y[kept[first:]]])
+    return np.asarray(kept, np.intp)

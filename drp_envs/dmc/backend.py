@@ -91,7 +91,7 @@ class PlaneDepthMask:
         self.near = float(model.vis.map.znear) * extent
         self.far = float(model.vis.map.zfar) * extent
         self._fovy = np.nan
-        self._rays = np.zeros((size * size, 3))
+        self._rays = np.zeros((size * size, 3), np.float32)
 
     def _camera_rays(self) -> np.ndarray:
         """Per-pixel ray directions in the camera frame, scaled to unit depth (z = -1)."""
@@ -102,7 +102,7 @@ class PlaneDepthMask:
             centres = np.arange(s) + 0.5 - s / 2.0
             x = np.broadcast_to(centres[None, :] / focal, (s, s))
             y = np.broadcast_to(-centres[:, None] / focal, (s, s))  # image rows run downwards
-            self._rays = np.stack([x, y, -np.ones((s, s))], -1).reshape(-1, 3)
+            self._rays = np.stack([x, y, -np.ones((s, s))], -1).reshape(-1, 3).astype(np.float32)
             self._fovy = fovy
         return self._rays
 
@@ -110,28 +110,32 @@ class PlaneDepthMask:
         """Depth (along the view axis) of the nearest static plane at each pixel; inf if none."""
         data, model = self.physics.data.ptr, self.physics.model.ptr
         origin = data.cam_xpos[self.camera_id]
-        rays = self._camera_rays() @ data.cam_xmat[self.camera_id].reshape(3, 3).T
-        depth = np.full(len(rays), np.inf)
+        rotation = data.cam_xmat[self.camera_id].reshape(3, 3)
+        depth = np.full(len(self._rays), np.inf, np.float32)
         for g in self.planes:
             frame = data.geom_xmat[g].reshape(3, 3)
-            normal, centre = frame[:, 2], data.geom_xpos[g]
-            denom = rays @ normal
+            centre = data.geom_xpos[g]
+            # The camera-frame rays in the plane's frame: the columns are its (x, y, normal) axes.
+            rays = self._camera_rays() @ (rotation.T @ frame).astype(np.float32)
+            offset = (origin - centre) @ frame  # the camera in the plane's frame
             with np.errstate(divide="ignore", invalid="ignore"):
-                t = np.dot(centre - origin, normal) / denom
+                t = np.float32(-offset[2]) / rays[:, 2]
             hit = (t > 0) & np.isfinite(t)
-            local = (origin + t[:, None] * rays - centre) @ frame
             for axis in (0, 1):
                 half = float(model.geom_size[g, axis])
                 if half > 0:  # a plane of size 0 is infinite along that axis
-                    hit &= np.abs(local[:, axis]) <= half + PLANE_EDGE_MARGIN * t
-            depth = np.where(hit, np.minimum(depth, t), depth)
+                    local = np.float32(offset[axis]) + t * rays[:, axis]
+                    hit &= np.abs(local) <= half + PLANE_EDGE_MARGIN * t
+            np.minimum(depth, np.where(hit, t, np.float32(np.inf)), out=depth)
         return depth.reshape(self.size, self.size)
 
     def mask(self, depth_buffer: np.ndarray) -> np.ndarray:
         """Foreground bool [S, S] from the (bottom-up) depth buffer of the RGB pass."""
-        z = np.flipud(depth_buffer).astype(np.float64)
-        linear = self.near / (1.0 - z * (1.0 - self.near / self.far))
-        limit = np.minimum(self.plane_depth() * (1.0 - DEPTH_TOLERANCE), SKY_DEPTH * self.far)
+        z = np.flipud(depth_buffer)
+        linear = np.float32(self.near) / (1.0 - z * np.float32(1.0 - self.near / self.far))
+        limit = np.minimum(
+            self.plane_depth() * np.float32(1.0 - DEPTH_TOLERANCE), np.float32(SKY_DEPTH * self.far)
+        )
         return linear < limit
 
 
