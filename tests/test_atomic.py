@@ -134,10 +134,10 @@ def test_coords_are_positions_in_the_previous_frame_inside_its_foreground():
 
 
 def test_points_keep_their_distance_and_stay_in_a_featureless_foreground():
-    frames = np.full((2, S, S, 3), 90, np.uint8)  # no texture at all
+    frames = np.full((2, S, S, 3), 90, np.uint8)  # no texture: no good features at all
     frames[:, 10:40, 10:40] = 200
     fg = np.zeros((S, S), bool)
-    fg[14:36, 14:36] = True
+    fg[14:36, 14:36] = True  # flat inside: points come from random foreground pixels
     cfg = AtomicConfig(min_distance=4.0)
     tokens = extract_clip(frames, foreground=np.stack([fg, fg]), config=cfg, seed=0)
     valid = tokens["atomic_mask"][1] > 0
@@ -298,6 +298,8 @@ def test_bad_frames_and_masks_raise_value_error():
         ("motion_window", 1),
         ("min_motion_std", -0.1),
         ("min_distance", -1.0),
+        ("feature_quality", 0.0),
+        ("feature_quality", 1.5),
         ("lk_window", 8),
         ("lk_levels", -1),
         ("track_max_error", 0.0),
@@ -389,3 +391,19 @@ def test_dis_flow_options_are_applied_checked_and_survive_pickling():
     for kwargs in ({"refinement": -1}, {"patch_stride": 0}, {"refinement": 1.5}):
         with pytest.raises(ValueError, match=next(iter(kwargs))):
             DISFlow("medium", **kwargs)
+
+
+def test_feature_quality_puts_new_points_on_good_features_first():
+    frame = np.full((S, S, 3), 100, np.uint8)
+    yy, xx = np.mgrid[0:8, 0:8]
+    frame[20:28, 20:28] = rgb((((yy // 2 + xx // 2) % 2) * 255).astype(np.uint8))  # a checker
+    fg = np.zeros((S, S), bool)
+    fg[6:58, 6:58] = True  # flat everywhere but the checker
+    frames = np.stack([frame, frame])
+    near_checker = []
+    for quality in (0.01, None):
+        cfg = AtomicConfig(num_points=4, feature_quality=quality, min_motion_std=0.0)
+        tokens = extract_clip(frames, foreground=np.stack([fg, fg]), config=cfg, seed=0)
+        pix = tokens["atomic_coords"][1] * (S - 1)
+        near_checker.append(np.all((pix >= 17.5) & (pix <= 29.5), axis=1).sum())
+    assert near_checker == [4, 0]

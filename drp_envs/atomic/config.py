@@ -43,7 +43,12 @@ class AtomicConfig:
             standard deviation (sqrt(var x + var y), pixels) below this is dropped and resampled
             ("points with low temporal motion variance are filtered out"). 0 disables the test.
         min_distance: minimum distance in pixels between a newly sampled point and every other
-            point (relaxed for the rest when the foreground is too small for K such points).
+            point (relaxed for the rest when the foreground is too small for K such points;
+            the same rule as ``minDistance`` of ``cv2.goodFeaturesToTrack``).
+        feature_quality: None (default): new points are random foreground pixels. A number in
+            (0, 1]: good features are tried first, i.e. foreground pixels whose Shi-Tomasi
+            corner score is at least this fraction of the best in the mask (``qualityLevel`` of
+            ``cv2.goodFeaturesToTrack``; 0.01 is OpenCV's usual value); costs ~0.05 ms a step.
         lk_window: side of the pyramidal Lucas-Kanade search window (odd, pixels).
         lk_levels: pyramid levels of Lucas-Kanade above the base image.
         track_max_error: largest disagreement (pixels) between a point's Lucas-Kanade
@@ -75,6 +80,7 @@ class AtomicConfig:
     motion_window: int = 8
     min_motion_std: float = 0.2
     min_distance: float = 3.0
+    feature_quality: float | None = None
     lk_window: int = 9
     lk_levels: int = 1
     track_max_error: float = 2.0
@@ -98,6 +104,13 @@ class AtomicConfig:
         _check_int("motion_window", self.motion_window, 2)
         _check_float("min_motion_std", self.min_motion_std, 0.0)
         _check_float("min_distance", self.min_distance, 0.0)
+        if self.feature_quality is not None:
+            _check_float("feature_quality", self.feature_quality, 0.0, strict=True)
+            if self.feature_quality > 1.0:
+                raise ValueError(
+                    f"AtomicConfig.feature_quality must be None or in (0, 1], "
+                    f"got {self.feature_quality!r}"
+                )
         _check_int("lk_window", self.lk_window, 3)
         if self.lk_window % 2 == 0:
             raise ValueError(f"AtomicConfig.lk_window must be odd, got {self.lk_window}")

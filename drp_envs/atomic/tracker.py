@@ -8,11 +8,14 @@ more than ``track_max_error``), when it leaves the
 foreground, or when its positions over ``motion_window`` frames vary too little; the free slot
 is refilled in the same call, inside the foreground.
 
-Sampling: random foreground pixels (a seeded draw), at least ``min_distance`` from the other
-points and each other, then at any distance if the foreground is too small for that. Corners
-(``cv2.goodFeaturesToTrack``) were tried first: on 64 x 64 walker-run frames they were tracked no
-longer than random foreground pixels (2.6 against 2.8 steps on average) and cost more (a flow
-patch of P = 16 covers a quarter of the frame, so where in the limb the point sits matters little).
+Sampling: random foreground pixels (a seeded draw), or with ``feature_quality`` set the good
+features first (a high Shi-Tomasi corner score, the criterion of ``cv2.goodFeaturesToTrack``),
+each at least ``min_distance`` from the other points, then at any distance if the foreground is
+too small for that. Random pixels are the default: on 300 random-action 64 x 64 walker-run
+frames, points started on good features were tracked no longer than random ones (2.6 against 2.8
+steps on average) and finding them cost 0.04-0.06 ms a step (a flow patch of P = 16 covers a
+quarter of the frame, so where in a limb its point sits matters little); the paper, too, samples
+its points inside the mask.
 An empty foreground gives no points: the slots stay masked (atomic_mask 0) rather than falling
 back to the background, whose motion is not the agent's.
 """
@@ -110,7 +113,10 @@ class LKTracker:
         self._resampled = ~valid
         free = np.flatnonzero(~valid)
         if free.size:
-            new = self._sample(foreground, free.size, self._pos[valid])
+            gray = None
+            if self.config.feature_quality is not None:
+                gray = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
+            new = self._sample(gray, foreground, free.size, self._pos[valid])
             filled = free[: len(new)]
             self._pos[filled] = new
             valid[filled] = True
@@ -143,26 +149,38 @@ class LKTracker:
         self._pos[idx] = np.where(ok[:, None], p1, p0)
         self._valid[idx] = ok
 
-    def _sample(self, foreground: np.ndarray, count: int, existing: np.ndarray) -> np.ndarray:
-        """Up to ``count`` new (x, y) points: random pixels of ``foreground``.
+    def _sample(
+        self, gray: np.ndarray | None, foreground: np.ndarray, count: int, existing: np.ndarray
+    ) -> np.ndarray:
+        """Up to ``count`` new (x, y) points in ``foreground``, away from ``existing``.
 
-        Greedy over a seeded random order of the foreground pixels: a pixel is kept if it is at
-        least ``min_distance`` from ``existing`` and from every pixel kept before it; if that
-        leaves too few, a second pass keeps pixels more than half a pixel from all of them.
+        Candidates: the foreground pixels in a seeded random order; with ``feature_quality``
+        set, its good features come first (pixels whose Shi-Tomasi corner score, the smaller
+        eigenvalue of the 3 x 3 structure tensor, is at least ``feature_quality`` times the best
+        in the mask), each group in random order. Greedy over them: a candidate is kept if it
+        is at least ``min_distance`` from ``existing`` and from every candidate kept before it;
+        if that leaves too few, a second pass keeps candidates more than half a pixel from all.
         """
+        cfg = self.config
         pixels = np.flatnonzero(foreground)
         if pixels.size == 0:
             return np.zeros((0, 2), np.float32)
         pixels = pixels[self._rng.permutation(pixels.size)]
-        size = self.config.image_size
-        x, y = (pixels % size).astype(np.float32), (pixels // size).astype(np.float32)
-        kept = np.zeros(0, np.intp)
-        for min_distance in (self.config.min_distance, 0.0):
+        size = cfg.image_size
+        px, py = pixels % size, pixels // size
+        if cfg.feature_quality is not None:
+            # The corner score in the mask's bounding box (with the 3 x 3 block's margin) only.
+            x0, y0, w, h = cv2.boundingRect(foreground.astype(np.uint8))
+            x0, y0 = max(x0 - 1, 0), max(y0 - 1, 0)
+            crop = gray[y0 : y0 + h + 2, x0 : x0 + w + 2]
+            score = cv2.cornerMinEigenVal(crop, 3)[py - y0, px - x0]
+            good_first = np.argsort(score < cfg.feature_quality * score.max(), kind="stable")
+            px, py = px[good_first], py[good_first]
+        x, y = px.astype(np.float32), py.astype(np.float32)
+        kept = _greedy_far(x, y, count, existing, max(cfg.min_distance, 0.5))
+        if len(kept) < count:  # too small a foreground for min_distance: merely distinct
             taken = np.concatenate([existing, np.stack([x[kept], y[kept]], axis=1)])
-            more = _greedy_far(x, y, count - len(kept), taken, max(min_distance, 0.5))
-            kept = np.concatenate([kept, more])
-            if len(kept) == count:
-                break
+            kept = np.concatenate([kept, _greedy_far(x, y, count - len(kept), taken, 0.5)])
         points = np.empty((len(kept), 2), np.float32)
         points[:, 0], points[:, 1] = x[kept], y[kept]
         return points
