@@ -6,18 +6,21 @@ uniform random policy evaluated on the same episodes (same env, same episode see
 lengths). The score is the success rate on Meta-World (mean return on DMCR); the mean return is
 printed too, as it moves long before the success rate does.
 
-Why DRP/Reach-v0: it has a dense reward (Meta-World's shaped reach reward), a single goal
-position per episode and no object to manipulate, the cheapest task on which a pixel-based
-Dreamer can show progress; whether a given budget beats random is what this script measures (at
-1250 steps / 170 updates it did not: see the project report).
+Why DRP/Reach-v0: it has a dense reward (Meta-World's shaped reach reward, 0 to 10 a step), a
+single goal position per episode and no object to manipulate, the cheapest task on which a
+pixel-based Dreamer can show progress. (A DMC task was tried: on DRP/CheetahRun-v0 the
+extrinsic reward of early policies is about 0.01-0.02 a step, several times smaller than the weighted
+intrinsic bonus, and 400 updates left the return at the random policy's level.)
 
-The default budget (3000 env steps a seed: 1000 random prefill steps, the 100 warm-up updates of
-IPV, then one update every 5 steps, i.e. ~500 updates; 150-step episodes; evaluations at 2000 and
-3000 steps; three seeds as three parallel one-thread processes) is sized from a measured 2.9 s per
-small-preset update with one torch thread (load ~1 on two cores; the same update took 38 s with
-two threads, so keep ``--threads 1``): estimated ~27 min a seed alone, ~40 min for three
-sharing two cores.
-Updates dominate the cost (an env step is ~11 ms); on a loaded machine the run takes longer.
+The default budget: 4000 env steps a seed (1000 random prefill steps instead of Table 5's 5000,
+the 100 warm-up updates of IPV, then one update every 5 steps, i.e. ~700 updates), 150-step
+episodes instead of 500, evaluations at 2000 and 4000 steps, three seeds as three parallel
+one-thread processes (two threads each are many times slower when processes share two cores).
+The intrinsic bonus is off by default (``--intrinsic-weight 0``): it is normalised to about 1
+a step, so at the paper's weight 1.0 it made up some 40% of the imagined reward after 2500 steps
+of an earlier run, where exploration pays off only over the paper's 1e5+ steps. Every other
+value is Table 5's. Updates dominate the cost (about 4-5 s each with three processes on two
+cores), so a run takes about an hour; on a loaded machine longer.
 
 Without ``--pretrained`` the ``scratch`` variant runs (no pre-trained model needed); with it,
 ``drp`` (or ``--variant``).
@@ -25,7 +28,7 @@ Without ``--pretrained`` the ``scratch`` variant runs (no pre-trained model need
 Run::
 
     python benchmarks/learning.py                       # scratch, 3 seeds, default budget
-    python benchmarks/learning.py --pretrained PATH --variant drp --seeds 3 --jobs 2
+    python benchmarks/learning.py --pretrained drp-small-sim --variant drp --seeds 3 --jobs 3
 """
 
 from __future__ import annotations
@@ -61,14 +64,15 @@ def finetune_command(args: argparse.Namespace, seed: int, logdir: Path) -> list[
         cmd += ["--pretrained", args.pretrained]
     overrides = {
         "prefill": args.prefill,
-        "episode_steps": args.episode_steps,
-        "eval_episode_steps": args.episode_steps,
+        "intrinsic_weight": args.intrinsic_weight,
         "eval_every": args.eval_every,
         "eval_episodes": args.eval_episodes,
         "checkpoint_every": args.steps,
         "log_every": 500,
         "eval_video": False,
     }
+    if args.episode_steps:
+        overrides.update(episode_steps=args.episode_steps, eval_episode_steps=args.episode_steps)
     for key, value in overrides.items():
         cmd += ["--set", f"{key}={value}"]
     for pair in args.set or []:
@@ -101,7 +105,7 @@ def random_baseline(args: argparse.Namespace, seed: int) -> dict:
     from agents.evaluation import random_policy, run_episodes
     from agents.finetuner import make_env
 
-    env = make_env(args.env, max_episode_steps=args.episode_steps)
+    env = make_env(args.env, max_episode_steps=args.episode_steps or None)
     try:
         # Finetuner.evaluate() starts its episodes at seed + 1_000_000 by default.
         return run_episodes(env, random_policy(env.action_space, seed), args.eval_episodes,
@@ -121,12 +125,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variant", default=None,
                         help="default: drp with --pretrained, scratch without")
     parser.add_argument("--pretrained", default=None, help="pre-trained folder or shipped name")
-    parser.add_argument("--steps", type=int, default=3000, help="env steps per seed")
+    parser.add_argument("--steps", type=int, default=4000, help="env steps per seed")
     parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1")
     parser.add_argument("--jobs", type=int, default=3, help="seeds run in parallel processes")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
     parser.add_argument("--prefill", type=int, default=1000, help="random steps first")
-    parser.add_argument("--episode-steps", type=int, default=150, help="episode length")
+    parser.add_argument("--episode-steps", type=int, default=150,
+                        help="episode length (0: the environment's own)")
+    parser.add_argument("--intrinsic-weight", type=float, default=0.0,
+                        help="lambda of the video-based bonus (the paper: 1.0 Meta-World, 0.1 "
+                             "DMCR, for 1e5+ steps; see the module docstring)")
     parser.add_argument("--eval-every", type=int, default=2000, help="env steps between evals")
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--logdir", default="runs/learning")
