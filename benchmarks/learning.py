@@ -9,8 +9,8 @@ printed too, as it moves long before the success rate does.
 Why DRP/Reach-v0: it has a dense reward (Meta-World's shaped reach reward, 0 to 10 a step), a
 single goal position per episode and no object to manipulate, the cheapest task on which a
 pixel-based Dreamer can show progress. (A DMC task was tried: on DRP/CheetahRun-v0 the
-extrinsic reward of early policies is about 0.01-0.02 a step, several times smaller than the weighted
-intrinsic bonus, and 400 updates left the return at the random policy's level.)
+extrinsic reward of early policies is about 0.01-0.02 a step, several times smaller than the
+weighted intrinsic bonus, and 400 updates left the return at the random policy's level.)
 
 The default budget: 4000 env steps a seed (1000 random prefill steps instead of Table 5's 5000,
 the 100 warm-up updates of IPV, then one update every 5 steps, i.e. ~700 updates), 150-step
