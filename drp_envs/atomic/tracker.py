@@ -4,9 +4,9 @@ Each of the K slots holds one trajectory: a slot keeps its point while the point
 stays in the foreground and keeps moving, so the token index of a slot follows one local motion
 over time (the DAE's inter-frame attention runs along it). A point is dropped when Lucas-Kanade
 loses it (status 0, outside the frame, or its displacement disagrees with the dense flow by
-more than ``track_max_error``), when it leaves the
-foreground, or when its positions over ``motion_window`` frames vary too little; the free slot
-is refilled in the same call, inside the foreground.
+more than ``track_max_error``), when it leaves the foreground, or when its positions over
+``motion_window`` frames vary too little; the free slot is refilled in the same call, inside the
+foreground.
 
 Sampling: random foreground pixels (a seeded draw), or with ``feature_quality`` set the good
 features first (a high Shi-Tomasi corner score, the criterion of ``cv2.goodFeaturesToTrack``),
@@ -54,7 +54,8 @@ class PointTracker(Protocol):
 
 
 class LKTracker:
-    """Good features + pyramidal Lucas-Kanade, checked against the dense flow, with resampling.
+    """Foreground points (random, or good features first) tracked by pyramidal Lucas-Kanade,
+    checked against the dense flow, with resampling.
 
     Args:
         config: the extractor's configuration (K, window, thresholds).

@@ -111,12 +111,13 @@ class PlaneDepthMask:
         data, model = self.physics.data.ptr, self.physics.model.ptr
         origin = data.cam_xpos[self.camera_id]
         rotation = data.cam_xmat[self.camera_id].reshape(3, 3)
-        depth = np.full(len(self._rays), np.inf, np.float32)
+        camera_rays = self._camera_rays()
+        depth = np.full(len(camera_rays), np.inf, np.float32)
         for g in self.planes:
             frame = data.geom_xmat[g].reshape(3, 3)
             centre = data.geom_xpos[g]
             # The camera-frame rays in the plane's frame: the columns are its (x, y, normal) axes.
-            rays = self._camera_rays() @ (rotation.T @ frame).astype(np.float32)
+            rays = camera_rays @ (rotation.T @ frame).astype(np.float32)
             offset = (origin - centre) @ frame  # the camera in the plane's frame
             with np.errstate(divide="ignore", invalid="ignore"):
                 t = np.float32(-offset[2]) / rays[:, 2]
