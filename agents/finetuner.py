@@ -46,6 +46,7 @@ import drp_envs  # noqa: F401  (registers the DRP/* ids)
 from agents.behavior import ActorCritic
 from agents.config import FinetuneConfig
 from agents.evaluation import run_episodes
+from agents.persistence import read_run, restore_run, save_run
 from agents.replay import ReplayBuffer
 from agents.variants import (
     Variant,
@@ -55,18 +56,8 @@ from agents.variants import (
     get_variant,
 )
 from agents.world_model import FilterState, WorldModel
-from drp_models.checkpoint import (
-    capture_rng_state,
-    checkpoint_path,
-    latest_checkpoint,
-    list_checkpoints,
-    load_checkpoint,
-    restore_rng_state,
-    save_checkpoint,
-)
+from drp_models.checkpoint import latest_checkpoint
 from drp_models.device import default_device
-
-CHECKPOINT_FORMAT = "drp-finetune"
 
 
 def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None,
@@ -243,19 +234,7 @@ class Finetuner:
 
         ``with_replay=False`` skips reading the replay file (enough to evaluate the policy; the
         replay stays empty, so do not resume training from such an instance)."""
-        path = Path(path)
-        logdir = None
-        if path.is_dir():
-            logdir = path
-            found = latest_checkpoint(path)
-            if found is None:
-                raise ValueError(f"{path} holds no checkpoint (expected checkpoints/step-*.pt)")
-            path = found
-        state = load_checkpoint(path, map_location="cpu")
-        if state.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{path} is not a DRP fine-tuning checkpoint")
-        if logdir is None and path.parent.name == "checkpoints":
-            logdir = path.parent.parent
+        state, path, logdir = read_run(path)
         variant = get_variant(state["variant"])
         config = FinetuneConfig.from_dict(state["config"])
         model = None
@@ -267,7 +246,7 @@ class Finetuner:
         ft = cls(state["env_id"], config, variant, model, seed=state["seed"], logdir=logdir,
                  num_envs=state["num_envs"], device=device,
                  pretrained_source=state.get("pretrained_source"))
-        ft._restore(state, path.parent / state["replay_file"] if with_replay else None)
+        restore_run(ft, state, path.parent / state["replay_file"] if with_replay else None)
         return ft
 
     def _open_logger(self) -> None:
@@ -464,69 +443,7 @@ class Finetuner:
         ``replay-<env_steps>.npz``; older checkpoints beyond the newest two are deleted."""
         if self._without_replay:
             raise ValueError("this Finetuner was loaded with with_replay=False: it cannot save")
-        if path is None:
-            if self.logdir is None:
-                raise ValueError("save() needs a path when the Finetuner has no logdir")
-            path = checkpoint_path(self.logdir, self.env_steps)
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        replay_file = f"replay-{self.env_steps:09d}.npz"
-        self.replay.save(path.parent / replay_file)
-        pre = self.world_model.pretrained
-        model_config = None
-        if pre is not None:
-            from drp_models.config import config_to_dict
-
-            model_config = config_to_dict(pre.config)
-        state = {
-            "format": CHECKPOINT_FORMAT,
-            "env_id": self.env_id,
-            "variant": self.variant.name,
-            "config": self.config.to_dict(),
-            "model_config": model_config,
-            "pretrained_source": self.pretrained_source,
-            "seed": self.seed,
-            "num_envs": self.num_envs,
-            "world_model": self.world_model.state_dict_all(),
-            "behavior": self.behavior.state_dict_all(),
-            "env_steps": self.env_steps,
-            "updates": self.updates,
-            "episodes": self.episodes,
-            "warmed_up": self.warmed_up,
-            "credit": self._credit,
-            "action_rng": self._action_rng.bit_generator.state,
-            "rng": capture_rng_state(),
-            "replay_file": replay_file,
-        }
-        save_checkpoint(path, state)
-        if self.logdir is not None and path.parent == self.logdir / "checkpoints":
-            self._prune(path.parent)
-        return path
-
-    def _prune(self, folder: Path, keep: int = 2) -> None:
-        found = list_checkpoints(self.logdir)
-        kept = found[-keep:]
-        keep_replays = {f"replay-{step:09d}.npz" for step, _ in kept}
-        for _, p in found[:-keep]:
-            p.unlink(missing_ok=True)
-        for p in folder.glob("replay-*.npz"):
-            if p.name not in keep_replays:
-                p.unlink(missing_ok=True)
-
-    def _restore(self, state: dict[str, Any], replay_path: Path | None) -> None:
-        self.world_model.load_state_dict_all(state["world_model"])
-        self.behavior.load_state_dict_all(state["behavior"])
-        if replay_path is not None:
-            self.replay = ReplayBuffer.load(replay_path)
-        else:
-            self._without_replay = True
-        self.env_steps = int(state["env_steps"])
-        self.updates = int(state["updates"])
-        self.episodes = int(state["episodes"])
-        self.warmed_up = bool(state["warmed_up"])
-        self._credit = int(state["credit"])
-        self._action_rng.bit_generator.state = state["action_rng"]
-        restore_rng_state(state["rng"])
+        return save_run(self, path)
 
     def close(self) -> None:
         """Close the environments and the run logger."""
