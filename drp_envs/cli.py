@@ -27,11 +27,15 @@ def _preview(args: argparse.Namespace) -> int:
 
     if args.env not in gym.registry:
         known = ", ".join(drp_envs.ENV_IDS)
-        print(f"unknown env id {args.env!r}; DRP ids: {known}", file=sys.stderr)
+        print(f"drp preview: error: unknown env id {args.env!r}; DRP ids: {known}", file=sys.stderr)
         return 2
-    paths = write_preview(
-        args.env, args.out, num_resets=args.resets, episode_steps=args.steps, seed=args.seed
-    )
+    try:
+        paths = write_preview(
+            args.env, args.out, num_resets=args.resets, episode_steps=args.steps, seed=args.seed
+        )
+    except ValueError as err:
+        print(f"drp preview: error: {err}", file=sys.stderr)
+        return 2
     for path in paths:
         print(path)
     return 0

@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from drp_envs.atomic import draw_keypoints
+from drp_envs.registration import ENV_IDS
 
 _TOKEN_KEYS = ("atomic_flow", "atomic_coords", "atomic_mask")
 
@@ -101,6 +102,10 @@ def write_preview(
         progress: show tqdm progress bars.
         **make_kwargs: passed to ``gymnasium.make`` (e.g. ``image_size=96``, ``num_points=8``).
 
+    Raises:
+        ValueError: ``env_id`` is not an environment with DRP observations, or ``out_dir`` is
+            a file.
+
     Returns:
         The two paths. The video shows frame o_{t-1} with each valid keypoint as a dot and its
         flow into o_t as an arrow, upscaled; its frame rate is the env's (at most 30 fps).
@@ -110,9 +115,18 @@ def write_preview(
     if episode_steps < 1:
         raise ValueError(f"episode_steps must be >= 1, got {episode_steps}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is an existing file, not a folder")
     env = gym.make(env_id, **make_kwargs)
     try:
+        space = env.observation_space
+        keys = set(space.spaces) if isinstance(space, gym.spaces.Dict) else set()
+        if not {"pixels", *_TOKEN_KEYS} <= keys:
+            raise ValueError(
+                f"{env_id} is not a DRP environment (its observations hold no pixels and "
+                f"atomic-action tokens); DRP ids: {', '.join(ENV_IDS)}"
+            )
+        out.mkdir(parents=True, exist_ok=True)
         firsts = []
         for i in tqdm(range(num_resets), desc="resets", disable=not progress):
             obs, _ = env.reset(seed=seed if i == 0 else None)

@@ -26,9 +26,15 @@ member              dtype, shape                 meaning
 ==================  ===========================  ==========================================
 
 Records are split deterministically: sorted by id, record ``i`` goes to shard ``i % n``. A shard
-is written to a temporary file and renamed into place, so a finished shard is complete; it is
-never rebuilt, and a killed run leaves only a temporary file that the next run ignores and
-replaces. A video that cannot be read is skipped and listed in the report, never a crash.
+is written to a temporary file and renamed into place, then its report; a killed run leaves only
+a temporary file that the next run ignores and replaces. A video that cannot be read is skipped
+and listed in the report, never a crash.
+
+A shard counts as finished, and is left as is by later runs, only when its report lists the
+same inputs (each video's path, size and modification time) as the corpus holds now and the
+shard holds exactly the videos and frames its report names. Otherwise it is rebuilt: a video
+fixed or replaced after a failed run is extracted again. When every video of a shard fails, no
+shard file is written (the report says why), so the next run tries again.
 
 Memory and size: a shard is built in memory, then streamed to disk without being joined. At the
 defaults (K = P = 16, 64 x 64) a frame costs about 28.8 KB (12 KB pixels, 16 KB float16 flow):
@@ -116,6 +122,9 @@ class ExtractReport:
         num_frames: frames stored in the shard.
         seconds: time spent building (0 when the shard already existed).
         rebuilt: False when the shard was already finished and left untouched.
+        inputs: ``{id: fingerprint}`` of every record of the shard (see
+            :func:`input_fingerprint`), as seen when the shard was built.
+        written: whether a shard file holds the result (False when every video failed).
     """
 
     shard_path: Path
@@ -127,6 +136,8 @@ class ExtractReport:
     num_frames: int = 0
     seconds: float = 0.0
     rebuilt: bool = True
+    inputs: dict[str, list[int]] = field(default_factory=dict)
+    written: bool = True
 
     @property
     def report_path(self) -> Path:
@@ -146,18 +157,62 @@ class ExtractReport:
             "ok": self.ok,
             "skipped": self.skipped,
             "too_short": self.too_short,
+            "written": self.written,
+            "inputs": self.inputs,
         }
 
     def summary(self) -> str:
         """One line for the console."""
         if not self.rebuilt:
             return f"{self.shard_path.name}: already built, left as is"
+        if not self.written:
+            return (
+                f"{self.shard_path.name}: not written: all {len(self.skipped)} videos failed "
+                f"(see {self.report_path.name}); the next run tries them again"
+            )
         rate = len(self.ok) / self.seconds if self.seconds > 0 else float("nan")
         return (
             f"{self.shard_path.name}: {len(self.ok)} videos ({self.num_frames} frames) in "
             f"{self.seconds:.1f} s ({rate:.2f} videos/s); {len(self.too_short)} too short, "
             f"{len(self.skipped)} unreadable (see {self.report_path.name})"
         )
+
+
+def input_fingerprint(record: VideoRecord) -> list[int]:
+    """``[size, mtime_ns]`` of a video file; of a frame folder, ``[total size, latest mtime_ns,
+    number of files]``; ``[-1, -1]`` when it does not exist. Changes when the input does."""
+    path = Path(record.path)
+    try:
+        if path.is_dir():
+            stats = [p.stat() for p in sorted(path.iterdir()) if p.is_file()]
+            return [
+                sum(st.st_size for st in stats),
+                max((st.st_mtime_ns for st in stats), default=0),
+                len(stats),
+            ]
+        st = path.stat()
+    except OSError:
+        return [-1, -1]
+    return [st.st_size, st.st_mtime_ns]
+
+
+def _finished(path: Path, stored: dict, inputs: dict[str, list[int]]) -> str | None:
+    """None when the shard at ``path`` is finished for these ``inputs``, else why it is not."""
+    if stored.get("inputs") != inputs:
+        return "its inputs changed since it was built (or its report predates input checks)"
+    if not stored.get("written", True):
+        return "the last run wrote no shard"
+    try:
+        with zipfile.ZipFile(path) as archive, np.load(path, allow_pickle=False) as npz:
+            names = {n.removesuffix(".npy") for n in archive.namelist()}
+            if not set(SHARD_MEMBERS) <= names:
+                return "it lacks members"
+            ids, lengths = list(npz["ids"]), npz["lengths"]
+    except (OSError, ValueError, zipfile.BadZipFile, KeyError, EOFError):
+        return "it cannot be read"
+    if ids != stored.get("ok") or int(lengths.sum()) != stored.get("num_frames"):
+        return "it does not hold the videos its report lists"
+    return None
 
 
 def _meta(config: AtomicConfig, min_frames: int, seed: int) -> dict:
@@ -312,7 +367,8 @@ def extract_corpus(
 
     Returns:
         the :class:`ExtractReport` of the shard (also written as JSON beside it). When the
-        shard already exists it is not rebuilt and the stored report is returned.
+        shard is already finished (same inputs, complete) it is not rebuilt and the stored
+        report is returned.
     """
     config = AtomicConfig() if config is None else config
     _check_shard(shard, num_shards)
@@ -322,22 +378,31 @@ def extract_corpus(
     meta = _meta(config, min_frames, seed)
     path = out / shard_name(shard, num_shards)
     report = ExtractReport(shard_path=path, shard=shard, num_shards=num_shards)
-    if path.exists():
-        _check_meta(out, meta)
-        report.rebuilt = False
-        if report.report_path.exists():
-            stored = json.loads(report.report_path.read_text())
-            report.ok, report.skipped = stored["ok"], stored["skipped"]
-            report.too_short, report.num_frames = stored["too_short"], stored["num_frames"]
-        if progress:
-            print(report.summary())
-        return report
-
     if isinstance(data, str | Path):
         records = discover(data, layout=layout)  # bad input fails before anything is written
     else:
         records = list(data)
     mine = split_records(records, shard, num_shards)
+    report.inputs = {record.id: input_fingerprint(record) for record in mine}
+    if path.exists() or report.report_path.exists():
+        _check_meta(out, meta)
+        stored = None
+        if report.report_path.exists():
+            try:
+                stored = json.loads(report.report_path.read_text())
+            except (OSError, ValueError):
+                stored = None
+        why = "it has no readable report" if stored is None else None
+        why = why or (_finished(path, stored, report.inputs) if path.exists() else "no shard")
+        if why is None:
+            report.rebuilt = False
+            report.ok, report.skipped = stored["ok"], stored["skipped"]
+            report.too_short, report.num_frames = stored["too_short"], stored["num_frames"]
+            if progress:
+                print(report.summary())
+            return report
+        if progress and path.exists():
+            print(f"{path.name}: rebuilding: {why}")
     out.mkdir(parents=True, exist_ok=True)
     _check_meta(out, meta)
     _remove_stale_tmp(path)
@@ -366,7 +431,11 @@ def extract_corpus(
         videos.append({"id": record.id, "label": record.label, "pixels": frames, **tokens})
         report.ok.append(record.id)
     bar.close()
-    report.num_frames = _save_shard(path, videos, config)
+    report.written = bool(videos) or not report.skipped
+    if report.written:
+        report.num_frames = _save_shard(path, videos, config)
+    else:  # every video failed: leave no shard that a later run would take as finished
+        path.unlink(missing_ok=True)
     report.seconds = time.perf_counter() - start
     _write_json(report.report_path, report.to_json())
     if progress:

@@ -166,3 +166,40 @@ def test_extract_command_line_bad_input_exits_2_and_writes_nothing(tmp_path, cap
     assert args.func(args) == 2
     assert "not found" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_shard_whose_videos_all_failed_is_not_kept_and_is_built_once_fixed(tmp_path, capsys):
+    corpus = tmp_path / "corpus"
+    corpus.mkdir()
+    broken = corpus / "clip-x.mp4"
+    broken.write_bytes(np.random.default_rng(2).bytes(4000))
+    out = tmp_path / "cache"
+    first = extract_corpus(corpus, out, config=CONFIG, progress=False)
+    assert first.ok == [] and list(first.skipped) == ["clip-x"]
+    assert not first.shard_path.exists()  # no empty shard that later runs take as finished
+    assert json.loads(first.report_path.read_text())["written"] is False
+    write_video(broken, moving_square(30))  # the video is fixed
+    second = extract_corpus(corpus, out, config=CONFIG, progress=False)
+    assert second.rebuilt and second.ok == ["clip-x"] and second.shard_path.exists()
+    with np.load(second.shard_path) as shard:
+        assert list(shard["ids"]) == ["clip-x"] and len(shard["pixels"]) == 30
+
+
+def test_a_shard_is_rebuilt_when_its_inputs_change_or_it_lacks_its_videos(corpus, tmp_path):
+    import shutil
+
+    data = tmp_path / "corpus"
+    shutil.copytree(corpus, data)
+    out = tmp_path / "cache"
+    first = extract_corpus(data, out, config=CONFIG, progress=False)
+    assert first.ok == list(GOOD)
+    write_video(data / "clip-b.mp4", moving_square(40, seed=7))  # replaced by a longer video
+    second = extract_corpus(data, out, config=CONFIG, progress=False)
+    assert second.rebuilt and second.num_frames == first.num_frames - 28 + 40
+    assert not extract_corpus(data, out, config=CONFIG, progress=False).rebuilt
+    with np.load(second.shard_path) as shard:  # a shard swapped under its report
+        partial = {k: shard[k] for k in shard.files}
+    partial["ids"], partial["lengths"] = partial["ids"][:1], partial["lengths"][:1]
+    np.savez(second.shard_path, **partial)
+    third = extract_corpus(data, out, config=CONFIG, progress=False)
+    assert third.rebuilt and third.ok == list(GOOD) and third.num_frames == second.num_frames

@@ -144,6 +144,16 @@ def test_preview_command(tmp_path, capsys):
     assert cli_main(["preview", "--env", "DRP/Nope-v0", "--out", str(tmp_path)]) == 2
 
 
+def test_preview_of_a_non_drp_env_or_into_a_file_is_one_line_exit_2(tmp_path, capsys):
+    assert cli_main(["preview", "--env", "CartPole-v1", "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err
+    assert "CartPole-v1 is not a DRP environment" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "p").exists()
+    (tmp_path / "file").write_text("x")
+    assert cli_main(["preview", "--env", "DRP/Reach-v0", "--out", str(tmp_path / "file")]) == 2
+    assert "existing file" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "env_id, kwargs, action_dim",
     [("DRP/DMC-v0", {"domain": "finger", "task": "spin"}, 2),
