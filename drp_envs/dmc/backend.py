@@ -26,6 +26,7 @@ from dm_control import suite
 from gymnasium import spaces
 
 from drp_envs.dmc.randomizer import VisualRandomizer
+from drp_envs.ground_truth import BodyPoses, CameraView, SceneGeometry
 
 SIM_STEPS_PER_EPISODE = 1000  # DMCR episodes: 1000 simulator steps (Sec. 10.2.1)
 DEFAULT_ACTION_REPEAT = 2  # DMCR action repeat (Sec. 10.2.1): 500 agent steps per episode
@@ -221,7 +222,7 @@ class FrameRenderer:
             self._rgb[...] = self._both[:, : self.size]
             self._seg[...] = self._both[:, self.size :]
         else:
-            mujoco.mjr_readPixels(self._seg, None, self.rect, context)
+            mujoco.mjr_readPixels(self._seg, self._depth if depth else None, self.rect, context)
 
     def _pass(self, rgb: bool, depth: bool, segment: bool) -> None:
         physics = self.physics
@@ -282,6 +283,31 @@ class FrameRenderer:
             g = self.scene.geoms[i]
             lut[g.segid + 1] = g.objid
         return lut[np.clip(self._segment_ids(), 0, len(lut) - 1)]
+
+
+    def geometry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Geom id, body id (-1: none, sky or a skin) and linear depth (metres, inf where no
+        body) per pixel of the current state, from a fresh segmentation pass: int32, int32,
+        float32 [S, S]."""
+        self._pass(rgb=False, depth=True, segment=True)
+        model = self.physics.model.ptr
+        geom_lut = np.full(self.scene.ngeom + 1, -1, np.int32)
+        body_lut = np.full(self.scene.ngeom + 1, -1, np.int32)
+        obj = mujoco.mjtObj
+        for i in range(self.scene.ngeom):
+            g = self.scene.geoms[i]
+            if g.objtype == obj.mjOBJ_GEOM:
+                geom_lut[g.segid + 1] = g.objid
+                body_lut[g.segid + 1] = model.geom_bodyid[g.objid]
+            elif g.objtype == obj.mjOBJ_SITE:
+                body_lut[g.segid + 1] = model.site_bodyid[g.objid]
+        ids = np.clip(self._segment_ids(), 0, len(geom_lut) - 1)
+        extent = float(model.stat.extent)
+        near, far = float(model.vis.map.znear) * extent, float(model.vis.map.zfar) * extent
+        z = np.flipud(self._depth)
+        depth = np.float32(near) / (1.0 - z * np.float32(1.0 - near / far))
+        bodies = body_lut[ids]
+        return geom_lut[ids], bodies, np.where(bodies >= 0, depth, np.float32(np.inf))
 
 
 class DMCBackend:
@@ -424,6 +450,25 @@ class DMCBackend:
     def segmentation_mask(self) -> np.ndarray:
         """The current foreground by a segmentation pass (to check the depth mode against)."""
         return self.renderer.segmentation_mask()
+
+    def scene_geometry(self) -> SceneGeometry:
+        """Per-pixel geom, body and depth of the current state (for exact motion)."""
+        geoms, bodies, depth = self.renderer.geometry()
+        return SceneGeometry(geoms, bodies, depth, self.camera_view())
+
+    def body_poses(self) -> BodyPoses:
+        """The bodies' world poses in the current state."""
+        return BodyPoses.of(self.physics.data.ptr)
+
+    def camera_view(self) -> CameraView:
+        """The rendering camera in the current state (the tracking cameras move)."""
+        data, model = self.physics.data.ptr, self.physics.model.ptr
+        return CameraView(
+            np.array(data.cam_xpos[self.camera_id], np.float64),
+            np.array(data.cam_xmat[self.camera_id], np.float64).reshape(3, 3),
+            float(model.cam_fovy[self.camera_id]),
+            self.image_size,
+        )
 
     def close(self) -> None:
         """Release the dm_control environment and its render contexts."""

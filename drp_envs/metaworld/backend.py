@@ -28,6 +28,8 @@ from gymnasium import spaces
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS, ML1_ARGS_KWARGS
 from metaworld.types import Task
 
+from drp_envs.ground_truth import BodyPoses, CameraView, SceneGeometry
+
 EPISODE_STEPS = 500  # Meta-World's max_path_length; supplementary 10.2.2
 _FOREGROUND_GROUP = 5  # geom group (unused by Meta-World's assets) holding the moving visual geoms
 _HIDDEN_GROUP = 3  # a geom group no scene option shows (unused by Meta-World's assets)
@@ -107,6 +109,7 @@ class _CameraRenderer:
         self._camera = mujoco.MjvCamera()
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._camera.fixedcamid = cam_id
+        self.camera_id = cam_id
         self._rect = mujoco.MjrRect(0, 0, image_size, image_size)
         self._rgb = np.empty((image_size, image_size, 3), dtype=np.uint8)
         self._depth = np.empty((image_size, image_size), dtype=np.float32)
@@ -161,6 +164,14 @@ class _CameraRenderer:
             if geoms[i].segid >= 0 and geoms[i].objtype == mujoco.mjtObj.mjOBJ_GEOM:
                 lookup[geoms[i].segid] = geoms[i].objid
         return np.where(segid >= 0, lookup[np.clip(segid, 0, self._scene.ngeom)], -1)
+
+    def geometry(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Geom id, body id (-1: none) and linear depth (metres, inf where no geom) per pixel,
+        from a segmentation render: int32, int32, float32 [H, W], upright as the frames."""
+        geoms = self.render_segmentation(data).astype(np.int32)
+        depth = self._linear_depth()
+        bodies = np.where(geoms >= 0, self.model.geom_bodyid[np.maximum(geoms, 0)], -1)
+        return geoms, bodies.astype(np.int32), np.where(geoms >= 0, depth, np.float32(np.inf))
 
     def close(self) -> None:
         if self._gl is not None:
@@ -278,6 +289,26 @@ class MetaWorldBackend:
         A slower, exact reference for the foreground mask: ``np.isin(seg, foreground_geoms)``.
         """
         return self._renderer.render_segmentation(self._env.data)
+
+    def scene_geometry(self) -> SceneGeometry:
+        """Per-pixel geom, body and depth of the current state (for exact motion)."""
+        geoms, bodies, depth = self._renderer.geometry(self._env.data)
+        return SceneGeometry(geoms, bodies, depth, self.camera_view())
+
+    def body_poses(self) -> BodyPoses:
+        """The bodies' world poses in the current state."""
+        return BodyPoses.of(self._env.data)
+
+    def camera_view(self) -> CameraView:
+        """The rendering camera (fixed); frames are stored bottom row first (upright)."""
+        cam, data = self._renderer.camera_id, self._env.data
+        return CameraView(
+            np.array(data.cam_xpos[cam], np.float64),
+            np.array(data.cam_xmat[cam], np.float64).reshape(3, 3),
+            float(self._env.model.cam_fovy[cam]),
+            self.image_size,
+            flip_rows=True,
+        )
 
     def close(self) -> None:
         """Free the GL context and the simulator."""
