@@ -15,6 +15,12 @@ key                dtype, shape               meaning
 
 At reset there is no previous frame: flow and mask are zero.
 
+Where the tokens come from (``atomic_source``): ``"estimated"`` (the default, and the only
+source pre-training videos have) runs the extractor on the rendered frames; ``"simulator"`` is
+an upper-bound ablation: the flow is the simulator's exact flow (:mod:`drp_envs.ground_truth`)
+and the points move with it, so the tokens hold no estimation error. Its cost is one extra
+segmentation pass a step.
+
 Actions: a wrong shape or a non-finite value raises ``ValueError``; values outside the bounds
 are clipped to them (as Meta-World does).
 """
@@ -28,6 +34,9 @@ import numpy as np
 from gymnasium import spaces
 
 from drp_envs.atomic import AtomicActionExtractor, AtomicConfig
+from drp_envs.ground_truth import SimulatorMotion
+
+ATOMIC_SOURCES = ("estimated", "simulator")
 
 
 class SimBackend(Protocol):
@@ -71,6 +80,10 @@ class DRPEnv(gym.Env):
         render_mode: ``None`` or ``"rgb_array"`` (returns the current frame).
         atomic_mode: ``"local"`` (K patches at tracked points) or ``"global"`` (one token: the
             whole flow field resized to P x P, the paper's Global Flow ablation).
+        atomic_source: ``"estimated"`` (flow estimated from the frames) or ``"simulator"``
+            (exact flow from the simulator's state, points moved with it: an upper-bound
+            ablation; the backend must provide scene geometry, see
+            :class:`~drp_envs.ground_truth.GroundTruthSource`).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
@@ -83,15 +96,26 @@ class DRPEnv(gym.Env):
         image_size: int = 64,
         render_mode: str | None = None,
         atomic_mode: str = "local",
+        atomic_source: str = "estimated",
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if atomic_source not in ATOMIC_SOURCES:
+            raise ValueError(
+                f"atomic_source must be one of {ATOMIC_SOURCES}, got {atomic_source!r}"
+            )
         self.backend = backend
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": backend.render_fps}
+        self.atomic_source = atomic_source
         self.atomic_config = AtomicConfig(
-            num_points=num_points, patch_size=patch_size, image_size=image_size, mode=atomic_mode
+            num_points=num_points,
+            patch_size=patch_size,
+            image_size=image_size,
+            mode=atomic_mode,
+            **({"tracker": "flow"} if atomic_source == "simulator" else {}),
         )
+        self._motion = SimulatorMotion(backend) if atomic_source == "simulator" else None
         self.extractor = AtomicActionExtractor(self.atomic_config)
         self.action_space = backend.action_space
         self.observation_space = observation_space(self.atomic_config)
@@ -111,6 +135,8 @@ class DRPEnv(gym.Env):
         episode_seed = int(self.np_random.integers(2**31 - 1))
         frame, foreground, info = self.backend.reset(episode_seed)
         self._frame, self._foreground = frame, foreground
+        if self._motion is not None:
+            self._motion.capture()
         tokens = self.extractor.reset(frame, foreground=foreground, seed=episode_seed)
         return self._observation(tokens), {**info, "episode_seed": episode_seed}
 
@@ -133,7 +159,8 @@ class DRPEnv(gym.Env):
         clipped = self.check_action(action)
         frame, foreground, reward, terminated, truncated, info = self.backend.step(clipped)
         self._frame, self._foreground = frame, foreground
-        tokens = self.extractor.step(frame, foreground=foreground)
+        exact = None if self._motion is None else self._motion.flow()
+        tokens = self.extractor.step(frame, foreground=foreground, flow=exact)
         return self._observation(tokens), float(reward), bool(terminated), bool(truncated), info
 
     def render(self) -> np.ndarray | None:

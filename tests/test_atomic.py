@@ -59,6 +59,9 @@ def square_scene(xs: list[int], y: int = 22, side: int = 20, seed: int = 1):
 
 CENTRE = np.zeros((S, S), bool)
 CENTRE[16:48, 16:48] = True
+# A fixed mask over a texture that moves everywhere is no foreground of the motion: with it the
+# flow must see the whole frame, not the frame blanked outside the mask.
+WHOLE_FRAME_FLOW = AtomicConfig(flow_on_foreground=False)
 
 
 def test_reset_is_zero_and_step_has_contract_shapes_dtypes_ranges():
@@ -87,7 +90,9 @@ def test_reset_is_zero_and_step_has_contract_shapes_dtypes_ranges():
 @pytest.mark.parametrize("dx, dy", [(2.0, -1.0), (1.5, 0.5), (-0.7, 1.3)])
 def test_flow_patches_recover_a_known_shift(dx, dy):
     frames = shifted_frames(4, dx, dy)
-    tokens = extract_clip(frames, foreground=np.stack([CENTRE] * 4), seed=0)
+    tokens = extract_clip(
+        frames, foreground=np.stack([CENTRE] * 4), config=WHOLE_FRAME_FLOW, seed=0
+    )
     p = AtomicConfig().patch_size
     for t in range(1, 4):
         valid = tokens["atomic_mask"][t] > 0
@@ -190,7 +195,7 @@ def test_a_point_whose_region_stops_moving_for_a_window_is_resampled():
     xs = [6 + 2 * t for t in range(6)] + [16] * 12  # moves until frame 5, then stands still
     frames, masks = square_scene(xs)
     for min_std, expect_resampling in ((0.5, True), (0.0, False)):
-        cfg = AtomicConfig(motion_window=window, min_motion_std=min_std)
+        cfg = AtomicConfig(motion_window=window, min_motion_std=min_std, min_motion_share=0.0)
         ext = AtomicActionExtractor(cfg)
         ext.reset(frames[0], foreground=masks[0], seed=0)
         ages, resampled = [], []  # index t: after the step whose tokens start at frame t
@@ -326,7 +331,7 @@ class FarnebackFlow:
 
 def test_a_plugged_in_flow_model_is_used_and_its_output_checked():
     frames = shifted_frames(2, 1.0, -1.0)
-    ext = AtomicActionExtractor(AtomicConfig(), flow=FarnebackFlow())
+    ext = AtomicActionExtractor(WHOLE_FRAME_FLOW, flow=FarnebackFlow())
     ext.reset(frames[0], foreground=CENTRE, seed=0)
     tokens = ext.step(frames[1], foreground=CENTRE)
     np.testing.assert_array_equal(ext.last_flow, FarnebackFlow()(frames[0], frames[1]))
@@ -373,7 +378,8 @@ def test_points_whose_tracked_motion_disagrees_with_the_flow_are_dropped(reporte
     masks = np.zeros((5, S, S), bool)
     for t in range(5):
         masks[t, 16:48, 12 + 2 * t : 40 + 2 * t] = True  # the foreground moves with the texture
-    ext = AtomicActionExtractor(AtomicConfig(min_motion_std=0.0), flow=ConstantFlow(*reported))
+    cfg = AtomicConfig(min_motion_std=0.0, tracker="lk", snap_distance=0.0)
+    ext = AtomicActionExtractor(cfg, flow=ConstantFlow(*reported))
     ext.reset(frames[0], foreground=masks[0], seed=0)
     ext.step(frames[1], foreground=masks[1])
     for t in range(2, 5):
@@ -407,3 +413,90 @@ def test_feature_quality_puts_new_points_on_good_features_first():
         pix = tokens["atomic_coords"][1] * (S - 1)
         near_checker.append(np.all((pix >= 17.5) & (pix <= 29.5), axis=1).sum())
     assert near_checker == [4, 0]
+
+
+def test_flow_tracker_moves_points_by_the_given_flow_and_keeps_them():
+    frames = shifted_frames(6, 1.0, 0.5)
+    fg = np.ones((6, S, S), bool)
+    ext = AtomicActionExtractor(AtomicConfig(min_motion_std=0.0))
+    assert ext.config.tracker == "flow"
+    ext.reset(frames[0], foreground=fg[0], seed=0)
+    exact = np.broadcast_to(np.float32([1.0, 0.5]), (S, S, 2)).copy()
+    first = ext.step(frames[1], foreground=fg[1], flow=exact)
+    np.testing.assert_array_equal(ext.last_flow, exact)  # the given flow, not an estimate
+    second = ext.step(frames[2], foreground=fg[2], flow=exact)
+    kept = (first["atomic_mask"] > 0) & ~ext.tracker.resampled
+    moved = (second["atomic_coords"] - first["atomic_coords"])[kept] * (S - 1)
+    inside = np.all(first["atomic_coords"][kept] * (S - 1) < S - 3, axis=1)
+    assert inside.sum() >= 8
+    np.testing.assert_allclose(moved[inside], np.broadcast_to([1.0, 0.5], moved[inside].shape),
+                               atol=1e-4)
+    with pytest.raises(ValueError, match="given flow"):
+        ext.step(frames[3], foreground=fg[3], flow=np.zeros((S, S), np.float32))
+
+
+def test_a_point_that_slides_off_a_thin_limb_is_snapped_back_or_dropped_beyond_reach():
+    frames = np.full((3, S, S, 3), 100, np.uint8)
+    limb = np.zeros((S, S), bool)
+    limb[30:33, 10:54] = True  # a horizontal limb, 3 px thick
+    drift = np.broadcast_to(np.float32([0.0, 2.0]), (S, S, 2)).copy()  # says "2 px down"
+    for snap, kept in ((2.0, True), (0.0, False)):
+        cfg = AtomicConfig(num_points=4, min_motion_std=0.0, snap_distance=snap)
+        ext = AtomicActionExtractor(cfg)
+        ext.reset(frames[0], foreground=limb, seed=0)
+        ext.step(frames[1], foreground=limb, flow=drift)  # points land up to 2 px below
+        tokens = ext.step(frames[2], foreground=limb, flow=drift)
+        pix = np.rint(tokens["atomic_coords"] * (S - 1)).astype(int)
+        assert limb[pix[:, 1], pix[:, 0]].all()  # whatever happens, points are on the limb
+        assert (not ext.tracker.resampled.any()) == kept
+
+
+def test_relative_motion_filter_keeps_a_slow_body_and_drops_a_still_point_among_movers():
+    window = 4
+    frames = np.full((12, S, S, 3), 100, np.uint8)
+    fg = np.ones((12, S, S), bool)
+    slow = np.broadcast_to(np.float32([0.05, 0.0]), (S, S, 2)).copy()  # everything creeps
+    mixed = slow * 40  # 2 px a step, but the left half stands still
+    mixed[:, : S // 2] = 0
+    for flow, expect_drops in ((slow, False), (mixed, True)):
+        cfg = AtomicConfig(motion_window=window, min_motion_std=0.5, min_motion_share=0.25)
+        ext = AtomicActionExtractor(cfg)
+        ext.reset(frames[0], foreground=fg[0], seed=0)
+        drops = []
+        for t in range(1, 10):
+            tokens = ext.step(frames[t], foreground=fg[t], flow=flow)
+            x = tokens["atomic_coords"][:, 0] * (S - 1)
+            if t > 1:  # the first step fills every slot
+                drops.append(ext.tracker.resampled & (x < S // 2 - 1))
+        assert np.any(drops) == expect_drops
+    absolute = AtomicActionExtractor(AtomicConfig(motion_window=window, min_motion_std=0.5,
+                                                  min_motion_share=0.0))
+    absolute.reset(frames[0], foreground=fg[0], seed=0)
+    for t in range(1, 10):
+        absolute.step(frames[t], foreground=fg[t], flow=slow)
+    assert absolute.tracker.ages.max() <= window  # the absolute test alone kills a slow body
+
+
+class RecordingFlow:
+    """Zero flow that remembers the frames it was given."""
+
+    def __call__(self, prev_rgb: np.ndarray, next_rgb: np.ndarray) -> np.ndarray:
+        self.seen = (prev_rgb.copy(), next_rgb.copy())
+        return np.zeros((S, S, 2), np.float32)
+
+
+def test_flow_on_foreground_blanks_the_background_of_both_frames_only_when_both_masks_exist():
+    frames = shifted_frames(3, 1.0, 0.0)
+    a, b = np.zeros((S, S), bool), np.zeros((S, S), bool)
+    a[20:30, 20:30], b[20:30, 22:32] = True, True
+    for config, blanked in ((AtomicConfig(), True), (WHOLE_FRAME_FLOW, False)):
+        flow = RecordingFlow()
+        ext = AtomicActionExtractor(config, flow=flow)
+        ext.reset(frames[0], foreground=a, seed=0)
+        ext.step(frames[1], foreground=b)
+        prev, nxt = flow.seen
+        grown_a = cv2.dilate(a.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        assert (not prev[~grown_a].any()) == blanked and (not nxt[:, :19].any()) == blanked
+        np.testing.assert_array_equal(prev[grown_a], frames[0][grown_a])
+        ext.step(frames[2])  # no mask for the new frame: the whole frames are used
+        assert flow.seen[1][:, :19].any()

@@ -85,3 +85,26 @@ def test_attached_points_follow_their_bodies_and_match_the_flow():
         assert np.abs(moved - xy).max() > 0.2  # the walker moved
     finally:
         env.close()
+
+
+def test_simulator_source_gives_tokens_of_the_exact_flow():
+    env = gym.make("DRP/Reach-v0", atomic_source="simulator", num_points=8)
+    try:
+        obs, _ = env.reset(seed=0)
+        backend = env.unwrapped.backend
+        reference = SimulatorMotion(backend)
+        reference.capture()
+        for _ in range(3):
+            obs, *_ = env.step(env.action_space.sample())
+            flow = reference.flow()
+            valid = obs["atomic_mask"] > 0
+            assert valid.sum() == 8
+            pix = np.rint(obs["atomic_coords"][valid] * 63).astype(int)
+            np.testing.assert_allclose(
+                obs["atomic_flow"][valid, 8, 8], flow[pix[:, 1], pix[:, 0]], atol=1e-5
+            )
+        assert np.abs(flow).max() > 0.01  # the arm moved
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="atomic_source"):
+        gym.make("DRP/Reach-v0", atomic_source="oracle")

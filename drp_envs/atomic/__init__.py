@@ -22,7 +22,7 @@ from drp_envs.atomic.extractor import (
 )
 from drp_envs.atomic.flow import DISFlow, FlowEstimator
 from drp_envs.atomic.foreground import Foreground, MotionForeground
-from drp_envs.atomic.tracker import LKTracker, PointTracker
+from drp_envs.atomic.tracker import FlowTracker, LKTracker, PointTracker, make_tracker
 
 __all__ = [
     "ATOMIC_KEYS",
@@ -30,6 +30,7 @@ __all__ = [
     "AtomicConfig",
     "DISFlow",
     "FlowEstimator",
+    "FlowTracker",
     "Foreground",
     "LKTracker",
     "MotionForeground",
@@ -40,4 +41,5 @@ __all__ = [
     "draw_keypoints",
     "empty_tokens",
     "extract_clip",
+    "make_tracker",
 ]

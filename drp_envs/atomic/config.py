@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 MODES = ("local", "global")
+TRACKERS = ("lk", "flow")
 
 
 def _check_int(name: str, value: object, low: int) -> None:
@@ -42,6 +43,11 @@ class AtomicConfig:
         min_motion_std: a point whose positions over the last ``motion_window`` frames have a
             standard deviation (sqrt(var x + var y), pixels) below this is dropped and resampled
             ("points with low temporal motion variance are filtered out"). 0 disables the test.
+        min_motion_share: with a value above 0, a point is dropped for too little motion only if
+            its spread is also below this share of the median spread of the other judged points:
+            on a slow task, where everything moves little, nothing is dropped for it; a point
+            that stands still while the rest of the body moves still is. 0 keeps the absolute
+            test alone.
         min_distance: minimum distance in pixels between a newly sampled point and every other
             point (relaxed for the rest when the foreground is too small for K such points;
             the same rule as ``minDistance`` of ``cv2.goodFeaturesToTrack``).
@@ -49,6 +55,17 @@ class AtomicConfig:
             (0, 1]: good features are tried first, i.e. foreground pixels whose Shi-Tomasi
             corner score is at least this fraction of the best in the mask (``qualityLevel`` of
             ``cv2.goodFeaturesToTrack``; 0.01 is OpenCV's usual value); costs ~0.05 ms a step.
+        tracker: how points move from frame to frame. ``"lk"``: pyramidal Lucas-Kanade,
+            checked against the dense flow (``track_max_error``). ``"flow"``: each point moves by
+            the dense flow at its position (interpolated over its foreground neighbours), with
+            no second estimate; the environments' ``atomic_source="simulator"`` uses it with
+            the exact flow.
+        snap_distance: a point that lands off the foreground is moved onto the nearest
+            foreground pixel when one lies within this many pixels, instead of being dropped
+            (thin limbs at 64 x 64 are 2-3 pixels wide); 0 drops it.
+        flow_on_foreground: when the foreground of both frames is given (the simulators), the
+            flow is estimated on frames whose background is blanked (black outside the masks,
+            dilated by one pixel), so that the scenery cannot pull the flow of the body.
         lk_window: side of the pyramidal Lucas-Kanade search window (odd, pixels).
         lk_levels: pyramid levels of Lucas-Kanade above the base image.
         track_max_error: largest disagreement (pixels) between a point's Lucas-Kanade
@@ -79,8 +96,12 @@ class AtomicConfig:
     mode: Literal["local", "global"] = "local"
     motion_window: int = 8
     min_motion_std: float = 0.2
+    min_motion_share: float = 0.25
     min_distance: float = 3.0
     feature_quality: float | None = None
+    tracker: Literal["lk", "flow"] = "flow"
+    snap_distance: float = 2.0
+    flow_on_foreground: bool = True
     lk_window: int = 9
     lk_levels: int = 1
     track_max_error: float = 2.0
@@ -103,7 +124,17 @@ class AtomicConfig:
             raise ValueError(f"AtomicConfig.mode must be one of {MODES}, got {self.mode!r}")
         _check_int("motion_window", self.motion_window, 2)
         _check_float("min_motion_std", self.min_motion_std, 0.0)
+        _check_float("min_motion_share", self.min_motion_share, 0.0)
         _check_float("min_distance", self.min_distance, 0.0)
+        if self.tracker not in TRACKERS:
+            raise ValueError(
+                f"AtomicConfig.tracker must be one of {TRACKERS}, got {self.tracker!r}"
+            )
+        _check_float("snap_distance", self.snap_distance, 0.0)
+        if not isinstance(self.flow_on_foreground, bool):
+            raise ValueError(
+                f"AtomicConfig.flow_on_foreground must be a bool, got {self.flow_on_foreground!r}"
+            )
         if self.feature_quality is not None:
             _check_float("feature_quality", self.feature_quality, 0.0, strict=True)
             if self.feature_quality > 1.0:

@@ -27,7 +27,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 from drp_envs.atomic.config import AtomicConfig
 from drp_envs.atomic.flow import DISFlow, FlowEstimator
 from drp_envs.atomic.foreground import Foreground, MotionForeground
-from drp_envs.atomic.tracker import LKTracker, PointTracker
+from drp_envs.atomic.tracker import PointTracker, make_tracker
 
 ATOMIC_KEYS: tuple[str, ...] = ("atomic_flow", "atomic_coords", "atomic_mask")
 
@@ -79,7 +79,8 @@ class AtomicActionExtractor:
         config: extraction parameters (defaults: K=16, P=16, 64 x 64).
         flow: dense flow model (default :class:`DISFlow`).
         foreground: model for frames given without a mask (default :class:`MotionForeground`).
-        tracker: point tracker (default :class:`LKTracker`); unused in global mode.
+        tracker: point tracker (default: the one ``config.tracker`` names); unused in global
+            mode.
         opencv_threads: if not None, ``cv2.setNumThreads(opencv_threads)`` (process-wide). The
             default 1: on 64 x 64 frames OpenCV's thread pool only adds hand-off cost (about
             0.1 ms a DMC step here), and RL runs parallelize over environments instead.
@@ -109,7 +110,7 @@ class AtomicActionExtractor:
         self.foreground = foreground or MotionForeground(
             cfg.foreground_min_flow, cfg.foreground_kernel
         )
-        self.tracker = tracker or LKTracker(cfg)
+        self.tracker = tracker or make_tracker(cfg)
         s, p = cfg.image_size, cfg.patch_size
         self._before = p // 2  # rows/columns of the window before its centre
         self._padded = np.zeros((s + p - 1, s + p - 1, 2), np.float32)
@@ -148,12 +149,17 @@ class AtomicActionExtractor:
         return empty_tokens(self.config)
 
     def step(
-        self, frame: np.ndarray, foreground: np.ndarray | None = None
+        self,
+        frame: np.ndarray,
+        foreground: np.ndarray | None = None,
+        flow: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
         """Tokens of the motion from the previous frame to ``frame``.
 
         ``foreground`` is the mask of ``frame`` (bool/uint8 [H, W]); it is used at the next step,
         when ``frame`` is the previous frame. None: computed from the flow by the foreground model.
+        ``flow``: the flow previous frame -> ``frame`` (float32 [H, W, 2]) when it is known, e.g.
+        the simulator's exact flow; None: estimated by the flow model.
         """
         if self._prev_frame is None:
             raise RuntimeError("call reset() before step()")
@@ -162,13 +168,16 @@ class AtomicActionExtractor:
         frame = check_frame(frame, s)
         fg_next = check_foreground(foreground, s)
         prev = self._prev_frame
-        flow = self.flow(prev, frame)
+        given = flow is not None
+        if not given:
+            flow = self._estimate_flow(prev, frame, self._prev_foreground, fg_next)
         if not isinstance(flow, np.ndarray) or flow.shape != (s, s, 2):
+            source = "the given flow" if given else f"flow estimator {type(self.flow).__name__}"
             raise ValueError(
-                f"flow estimator {type(self.flow).__name__} must return [{s}, {s}, 2], "
+                f"{source} must be [{s}, {s}, 2], "
                 f"got {getattr(flow, 'shape', type(flow).__name__)}"
             )
-        flow = flow if flow.dtype == np.float32 else flow.astype(np.float32)
+        flow = flow.astype(np.float32) if given or flow.dtype != np.float32 else flow
         np.minimum(flow, s, out=flow)  # clip to [-s, s] in place (np.clip's wrapper is slow)
         np.maximum(flow, -s, out=flow)
         self.last_flow = flow
@@ -184,6 +193,21 @@ class AtomicActionExtractor:
         self._prev_frame = frame.copy()
         self._prev_foreground = None if fg_next is None else fg_next.copy()
         return tokens
+
+    def _estimate_flow(
+        self,
+        prev: np.ndarray,
+        frame: np.ndarray,
+        prev_fg: np.ndarray | None,
+        next_fg: np.ndarray | None,
+    ) -> np.ndarray:
+        if self.config.flow_on_foreground and prev_fg is not None and next_fg is not None:
+            kernel = np.ones((3, 3), np.uint8)
+            keep0 = cv2.dilate(prev_fg.astype(np.uint8), kernel).astype(bool)
+            keep1 = cv2.dilate(next_fg.astype(np.uint8), kernel).astype(bool)
+            prev = np.where(keep0[..., None], prev, np.uint8(0))
+            frame = np.where(keep1[..., None], frame, np.uint8(0))
+        return self.flow(prev, frame)
 
     def _local_tokens(
         self, flow: np.ndarray, positions: np.ndarray, valid: np.ndarray

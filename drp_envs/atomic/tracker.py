@@ -2,11 +2,13 @@
 
 Each of the K slots holds one trajectory: a slot keeps its point while the point is tracked,
 stays in the foreground and keeps moving, so the token index of a slot follows one local motion
-over time (the DAE's inter-frame attention runs along it). A point is dropped when Lucas-Kanade
-loses it (status 0, outside the frame, or its displacement disagrees with the dense flow by
-more than ``track_max_error``), when it leaves the foreground, or when its positions over
-``motion_window`` frames vary too little; the free slot is refilled in the same call, inside the
-foreground.
+over time (the DAE's inter-frame attention runs along it). A point is dropped when it is lost
+(:class:`LKTracker`: Lucas-Kanade status 0, or a displacement that disagrees with the dense flow
+by more than ``track_max_error``; any tracker: outside the frame), when it leaves the foreground
+(unless ``snap_distance`` puts it back on a foreground pixel nearby), or when its positions over
+``motion_window`` frames vary too little (absolutely, and with ``min_motion_share`` also
+relative to the other points); the free slot is refilled in the same call, inside the
+foreground. :class:`FlowTracker` moves points by the dense flow alone.
 
 Sampling: random foreground pixels (a seeded draw), or with ``feature_quality`` set the good
 features first (a high Shi-Tomasi corner score, the criterion of ``cv2.goodFeaturesToTrack``),
@@ -53,9 +55,13 @@ class PointTracker(Protocol):
         """
 
 
-class LKTracker:
-    """Foreground points (random, or good features first) tracked by pyramidal Lucas-Kanade,
-    checked against the dense flow, with resampling.
+def make_tracker(config: AtomicConfig) -> PointTracker:
+    """The tracker ``config.tracker`` names: :class:`LKTracker` or :class:`FlowTracker`."""
+    return FlowTracker(config) if config.tracker == "flow" else LKTracker(config)
+
+
+class SlotTracker:
+    """K slots of foreground points with resampling; subclasses say how points move.
 
     Args:
         config: the extractor's configuration (K, window, thresholds).
@@ -64,11 +70,7 @@ class LKTracker:
     def __init__(self, config: AtomicConfig) -> None:
         self.config = config
         k, w = config.num_points, config.motion_window
-        self._lk_params = {
-            "winSize": (config.lk_window, config.lk_window),
-            "maxLevel": config.lk_levels,
-            "criteria": (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.03),
-        }
+        self._foreground: np.ndarray | None = None
         self._pos = np.zeros((k, 2), np.float32)
         self._valid = np.zeros(k, bool)
         self._age = np.zeros(k, np.int64)
@@ -99,7 +101,12 @@ class LKTracker:
         # Left the foreground? (Every position lies in [0, image_size - 1]: sampled pixels, and
         # Lucas-Kanade moves that leave the frame are rejected; so rounding stays in the frame.)
         ix = (self._pos + 0.5).astype(np.intp)
+        off = valid & ~foreground[ix[:, 1], ix[:, 0]]
+        if off.any() and self.config.snap_distance > 0:
+            self._snap(np.flatnonzero(off), foreground)
+            ix = (self._pos + 0.5).astype(np.intp)
         valid &= foreground[ix[:, 1], ix[:, 0]]
+        self._foreground = foreground
         # Record the positions; judge the motion of points tracked a full window.
         slot = self._tick % self.config.motion_window
         self._history[slot] = self._pos
@@ -109,7 +116,11 @@ class LKTracker:
             if judged.any():
                 spread = self._history.var(axis=0)
                 motion_std = np.sqrt(spread[:, 0] + spread[:, 1])
-                valid &= ~(judged & (motion_std < self.config.min_motion_std))
+                still = judged & (motion_std < self.config.min_motion_std)
+                share = self.config.min_motion_share
+                if share > 0 and still.any():
+                    still &= motion_std < share * np.median(motion_std[judged])
+                valid &= ~still
         # Refill free slots.
         self._resampled = ~valid
         free = np.flatnonzero(~valid)
@@ -128,27 +139,24 @@ class LKTracker:
         return self._pos.copy(), valid.copy()
 
     def advance(self, frame: np.ndarray, next_frame: np.ndarray, flow: np.ndarray) -> None:
-        idx = np.flatnonzero(self._valid)
-        if idx.size == 0:
+        raise NotImplementedError
+
+    def _snap(self, slots: np.ndarray, foreground: np.ndarray) -> None:
+        """Move the points of ``slots`` onto their nearest foreground pixel within
+        ``snap_distance`` (left in place where there is none)."""
+        if not foreground.any():
             return
-        g0 = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
-        g1 = cv2.cvtColor(next_frame, cv2.COLOR_RGB2GRAY)
-        p0 = self._pos[idx]
-        p1, status, _ = cv2.calcOpticalFlowPyrLK(
-            g0, g1, p0.reshape(-1, 1, 2), None, **self._lk_params
+        # Distance to, and label of, the nearest foreground pixel (the zeros of ~foreground).
+        dist, labels = cv2.distanceTransformWithLabels(
+            (~foreground).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
         )
-        p1 = p1.reshape(-1, 2)
-        # Cross-check against the dense flow at the point's pixel (two independent estimates).
-        half = 0.5 * (self.config.image_size - 1)
-        px = (p0 + 0.5).astype(np.intp)
-        error = p1 - p0
-        error -= flow[px[:, 1], px[:, 0]]
-        ok = error[:, 0] ** 2 + error[:, 1] ** 2 <= self.config.track_max_error**2
-        ok &= status.ravel() == 1
-        inside = np.abs(p1 - half) <= half  # False for NaN too
-        ok &= inside[:, 0] & inside[:, 1]
-        self._pos[idx] = np.where(ok[:, None], p1, p0)
-        self._valid[idx] = ok
+        zeros = np.argwhere(foreground)  # (y, x), row-major: OpenCV's label order
+        ix = (self._pos[slots] + 0.5).astype(np.intp)
+        near = dist[ix[:, 1], ix[:, 0]] <= self.config.snap_distance
+        target = zeros[labels[ix[:, 1], ix[:, 0]] - 1]
+        moved = slots[near]
+        self._pos[moved, 0] = target[near, 1]
+        self._pos[moved, 1] = target[near, 0]
 
     def _sample(
         self, gray: np.ndarray | None, foreground: np.ndarray, count: int, existing: np.ndarray
@@ -185,6 +193,86 @@ class LKTracker:
         points = np.empty((len(kept), 2), np.float32)
         points[:, 0], points[:, 1] = x[kept], y[kept]
         return points
+
+
+class LKTracker(SlotTracker):
+    """Foreground points (random, or good features first) tracked by pyramidal Lucas-Kanade,
+    checked against the dense flow, with resampling.
+
+    Args:
+        config: the extractor's configuration (K, window, thresholds).
+    """
+
+    def __init__(self, config: AtomicConfig) -> None:
+        super().__init__(config)
+        self._lk_params = {
+            "winSize": (config.lk_window, config.lk_window),
+            "maxLevel": config.lk_levels,
+            "criteria": (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.03),
+        }
+
+    def advance(self, frame: np.ndarray, next_frame: np.ndarray, flow: np.ndarray) -> None:
+        idx = np.flatnonzero(self._valid)
+        if idx.size == 0:
+            return
+        g0 = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
+        g1 = cv2.cvtColor(next_frame, cv2.COLOR_RGB2GRAY)
+        p0 = self._pos[idx]
+        p1, status, _ = cv2.calcOpticalFlowPyrLK(
+            g0, g1, p0.reshape(-1, 1, 2), None, **self._lk_params
+        )
+        p1 = p1.reshape(-1, 2)
+        # Cross-check against the dense flow at the point's pixel (two independent estimates).
+        half = 0.5 * (self.config.image_size - 1)
+        px = (p0 + 0.5).astype(np.intp)
+        error = p1 - p0
+        error -= flow[px[:, 1], px[:, 0]]
+        ok = error[:, 0] ** 2 + error[:, 1] ** 2 <= self.config.track_max_error**2
+        ok &= status.ravel() == 1
+        inside = np.abs(p1 - half) <= half  # False for NaN too
+        ok &= inside[:, 0] & inside[:, 1]
+        self._pos[idx] = np.where(ok[:, None], p1, p0)
+        self._valid[idx] = ok
+
+
+class FlowTracker(SlotTracker):
+    """Foreground points moved by the dense flow at their position, with resampling.
+
+    The displacement of a point is the bilinear interpolation of the flow over those of its
+    four neighbouring pixels that are foreground (the nearest pixel when none is), so that the
+    scenery's flow does not leak into a point on a thin limb. A point is lost only when it
+    leaves the frame. With exact flow this is exact tracking.
+
+    Args:
+        config: the extractor's configuration (K, window, thresholds).
+    """
+
+    def advance(self, frame: np.ndarray, next_frame: np.ndarray, flow: np.ndarray) -> None:
+        idx = np.flatnonzero(self._valid)
+        if idx.size == 0:
+            return
+        s = self.config.image_size
+        p0 = self._pos[idx]
+        x0 = np.clip(np.floor(p0[:, 0]).astype(np.intp), 0, s - 2)
+        y0 = np.clip(np.floor(p0[:, 1]).astype(np.intp), 0, s - 2)
+        fx, fy = p0[:, 0] - x0, p0[:, 1] - y0
+        xs = np.stack([x0, x0 + 1, x0, x0 + 1], axis=1)
+        ys = np.stack([y0, y0, y0 + 1, y0 + 1], axis=1)
+        weights = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+        if self._foreground is not None:
+            on = self._foreground[ys, xs]
+            masked = weights * on
+            total = masked.sum(axis=1, keepdims=True)
+            nearest = np.zeros_like(weights)
+            nearest[np.arange(len(idx)), np.argmax(weights, axis=1)] = 1.0
+            weights = np.where(total > 0, masked / np.maximum(total, 1e-12), nearest)
+        step = (flow[ys, xs] * weights[..., None]).sum(axis=1)
+        p1 = p0 + step
+        half = 0.5 * (s - 1)
+        inside = np.abs(p1 - half) <= half  # False for NaN too
+        ok = inside[:, 0] & inside[:, 1]
+        self._pos[idx] = np.where(ok[:, None], p1, p0).astype(np.float32)
+        self._valid[idx] = ok
 
 
 def _greedy_far(

@@ -31,6 +31,8 @@ class DMCRemasteredEnv(DRPEnv):
             :class:`~drp_envs.dmc.DMCBackend`).
         atomic_mode: ``"local"`` (K flow patches) or ``"global"`` (one token: the whole flow
             field, the paper's Global Flow ablation).
+        atomic_source: ``"estimated"`` (default) or ``"simulator"`` (tokens from the
+            simulator's exact flow: an upper-bound ablation, see :mod:`drp_envs.base`).
 
     Raises:
         ValueError: for an unknown domain/task (the message lists the valid ones) or factor.
@@ -51,6 +53,7 @@ class DMCRemasteredEnv(DRPEnv):
         sim_steps: int = SIM_STEPS_PER_EPISODE,
         foreground: str = "auto",
         atomic_mode: str = "local",
+        atomic_source: str = "estimated",
     ) -> None:
         backend = DMCBackend(
             domain,
@@ -70,4 +73,5 @@ class DMCRemasteredEnv(DRPEnv):
             image_size=image_size,
             render_mode=render_mode,
             atomic_mode=atomic_mode,
+            atomic_source=atomic_source,
         )

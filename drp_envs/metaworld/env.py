@@ -34,6 +34,8 @@ class MetaWorldEnv(DRPEnv):
         camera: Meta-World camera name.
         atomic_mode: ``"local"`` (K flow patches) or ``"global"`` (one token: the whole flow
             field, the paper's Global Flow ablation).
+        atomic_source: ``"estimated"`` (default) or ``"simulator"`` (tokens from the
+            simulator's exact flow: an upper-bound ablation, see :mod:`drp_envs.base`).
     """
 
     def __init__(
@@ -45,13 +47,20 @@ class MetaWorldEnv(DRPEnv):
         render_mode: str | None = None,
         camera: str = "corner",
         atomic_mode: str = "local",
+        atomic_source: str = "estimated",
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         backend = MetaWorldBackend(task, image_size=image_size, camera=camera)
         try:
             super().__init__(
-                backend, num_points, patch_size, image_size, render_mode, atomic_mode=atomic_mode
+                backend,
+                num_points,
+                patch_size,
+                image_size,
+                render_mode,
+                atomic_mode=atomic_mode,
+                atomic_source=atomic_source,
             )
         except Exception:
             backend.close()
