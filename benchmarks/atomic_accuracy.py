@@ -23,11 +23,18 @@ Variants are extractor settings (AtomicConfig fields) on the env's defaults (``d
 flow on the foreground, points moved by the flow, snapped back onto the foreground, relative
 motion filter; ``lk``: the earlier default, Lucas-Kanade checked against the flow);
 ``simulator`` is the environment's ``atomic_source="simulator"`` mode (exact flow, points moved
-by it): an upper bound, not an estimate. Run::
+by it): an upper bound, not an estimate. ``clip`` re-extracts the rendered frames as
+``drp extract`` does a video (bidirectional tracking through clips of 60 frames, motion
+foreground; ``clip+fg``: with the simulator's masks), judged by the same ground truth.
+
+With ``--corpus DIR`` it also reports, over every 25-frame window (``--window``) of every video
+of a corpus, the share of slots that keep one point through the whole window, for ``drp
+extract``'s bidirectional tracking and for the step-by-step extractor. Run::
 
     MUJOCO_GL=egl python benchmarks/atomic_accuracy.py
     MUJOCO_GL=egl python benchmarks/atomic_accuracy.py --envs DRP/WalkerRun-v0 --steps 150 \
         --variants default flow-track
+    MUJOCO_GL=egl python benchmarks/atomic_accuracy.py --variants --corpus data/sim-corpus
 """
 
 from __future__ import annotations
@@ -47,11 +54,17 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 import drp_envs  # noqa: E402
-from drp_envs.atomic import AtomicActionExtractor  # noqa: E402
-from drp_envs.ground_truth import SurfacePoints, exact_flow  # noqa: E402
+from drp_envs.atomic import (  # noqa: E402
+    AtomicActionExtractor,
+    AtomicConfig,
+    clip_tracks,
+    tokens_from_tracks,
+)
+from drp_envs.ground_truth import BodyPoses, SceneGeometry, SurfacePoints, exact_flow  # noqa: E402
 from drp_envs.registration import METAWORLD_TASKS  # noqa: E402
 
 CONTINUE_PX = 2.0  # a slot continues its point while within this distance of it
+CLIP_FRAMES = 60  # clip length of the "clip" variant (the simulator corpus's video length)
 
 # name -> AtomicConfig overrides on the env's config ("atomic_source" selects the env mode).
 VARIANTS: dict[str, dict] = {
@@ -66,6 +79,8 @@ VARIANTS: dict[str, dict] = {
     "fg+flow+snap": {"min_motion_share": 0.0},
     "no-motion-filter": {"min_motion_std": 0.0},
     "simulator": {"atomic_source": "simulator"},
+    "clip": {},  # drp extract's bidirectional clip tracking of the frames, motion foreground
+    "clip+fg": {},  # the same with the simulator's foreground masks
 }
 
 
@@ -121,7 +136,7 @@ class Tally:
         return {
             "centre": centre,
             "centre_zero": zero,
-            "ratio": centre / zero if zero > 0 else float("nan"),
+            "ratio": centre / zero if zero > 1e-3 else float("nan"),
             "robot": med(self.robot),
             "robot_zero": med(self.robot_zero),
             "track": float(np.median(self.track)) if self.track else float("nan"),
@@ -133,95 +148,223 @@ class Tally:
         }
 
 
-def measure(env_id: str, variant: str, steps: int, seed: int, noise: float) -> dict[str, float]:
-    """Run ``steps`` steps of ``env_id`` under ``variant``; figures against ground truth."""
-    overrides = dict(VARIANTS[variant])
+@dataclasses.dataclass
+class Step:
+    """One transition o_{t-1} -> o_t: the tokens, and the ground truth to judge them by."""
+
+    tokens: dict[str, np.ndarray]
+    new: np.ndarray  # bool [K]: slots whose point was (re)sampled in o_{t-1}
+    robot: np.ndarray  # bool [S, S]: the robot's pixels in o_{t-1}
+    flow: np.ndarray  # exact flow o_{t-1} -> o_t
+    geometry: SceneGeometry  # of o_{t-1}
+    poses: BodyPoses  # of o_{t-1}
+    frame: np.ndarray  # o_t
+    first: bool  # o_{t-1} is the first frame of an episode
+
+
+def run_env(
+    env_id: str, variant: str, steps: int, seed: int, noise: float
+) -> tuple[list[Step], np.ndarray, float, AtomicConfig]:
+    """``steps`` steps of ``env_id`` under ``variant``: the steps, the first frame, and the
+    seconds spent inside the extractor."""
+    overrides = dict(VARIANTS.get(variant, {}))
     source = overrides.pop("atomic_source", "estimated")
     env = gym.make(env_id, atomic_source=source)
     base = env.unwrapped
+    seconds = 0.0
     try:
         if overrides:
             config = dataclasses.replace(base.atomic_config, **overrides)
             base.extractor = AtomicActionExtractor(config)
         ext = base.extractor
-        cfg = ext.config
         inner_step = ext.step
 
         def timed_step(*args, **kwargs):
+            nonlocal seconds
             start = time.perf_counter()
             try:
                 return inner_step(*args, **kwargs)
             finally:
-                tally.seconds += time.perf_counter() - start
+                seconds += time.perf_counter() - start
 
         ext.step = timed_step
         sim = base.backend
-        s, p, k = cfg.image_size, cfg.patch_size, cfg.num_points
-        tally = Tally(k)
+        k = ext.config.num_points
         act = _policy(env, seed, noise)
-        _, info = env.reset(seed=seed)
-        anchors: list[SurfacePoints | None] = [None] * k
+        obs, info = env.reset(seed=seed)
+        first_frame = obs["pixels"]
         geometry, poses = sim.scene_geometry(), sim.body_poses()
+        records, first = [], True
         for _ in range(steps):
             robot = base.foreground.copy()
             obs, _, terminated, truncated, info = env.step(act(info))
-            tally.steps += 1
-            next_poses, next_camera = sim.body_poses(), sim.camera_view()
-            flow = exact_flow(geometry, poses, next_poses, next_camera)
-            valid = obs["atomic_mask"] > 0
-            pos = obs["atomic_coords"] * (s - 1)  # in o_{t-1}
-            centre = np.clip(np.rint(pos).astype(np.intp), 0, s - 1)
-            tally.valid.append(valid.mean())
-            covered = np.zeros((s, s), bool)
-            new = getattr(ext.tracker, "resampled", np.ones(k, bool))
-            lo, hi = p // 2, p - p // 2
-            for j in np.flatnonzero(valid):
-                x, y = centre[j]
-                covered[max(0, y - lo) : y + hi, max(0, x - lo) : x + hi] = True
-            tally.cover.append((covered & robot).sum() / max(robot.sum(), 1))
-            if valid.any():
-                c = centre[valid]
-                truth = flow[c[:, 1], c[:, 0]]
-                est = obs["atomic_flow"][valid, p // 2, p // 2]
-                tally.centre.append(np.linalg.norm(est - truth, axis=-1))
-                tally.centre_zero.append(np.linalg.norm(truth, axis=-1))
-                gt_win = _windows(flow, c, p)
-                on = _windows(robot, c, p)
-                diff = np.linalg.norm(obs["atomic_flow"][valid] - gt_win, axis=-1)
-                tally.robot.append(diff[on])
-                tally.robot_zero.append(np.linalg.norm(gt_win, axis=-1)[on])
-            # Tracks: the surface point each slot started on, followed exactly.
-            for j in range(k):
-                if not valid[j]:
-                    tally.close_run(j)
-                    anchors[j] = None
-                    continue
-                if anchors[j] is not None and not new[j]:
-                    tally.chances += 1
-                    true_xy, _ = anchors[j].positions(poses, geometry.camera)
-                    error = float(np.linalg.norm(pos[j] - true_xy[0]))
-                    tally.track.append(error)
-                    if error <= CONTINUE_PX:
-                        tally.continued += 1
-                        tally.run[j] += 1
-                        continue
-                elif anchors[j] is not None:
-                    tally.chances += 1  # dropped and resampled: the point was not continued
-                tally.close_run(j)
-                anchors[j] = SurfacePoints.attach(geometry, poses, pos[j : j + 1])
-                tally.run[j] = 1
-            geometry, poses = sim.scene_geometry(), next_poses
+            next_poses = sim.body_poses()
+            flow = exact_flow(geometry, poses, next_poses, sim.camera_view())
+            new = np.array(getattr(ext.tracker, "resampled", np.ones(k, bool)))
+            tokens = {key: obs[key] for key in ("atomic_flow", "atomic_coords", "atomic_mask")}
+            records.append(Step(tokens, new, robot, flow, geometry, poses, obs["pixels"], first))
+            geometry, poses, first = sim.scene_geometry(), next_poses, False
             if terminated or truncated:
-                for j in range(k):
-                    tally.close_run(j)
-                anchors = [None] * k
-                _, info = env.reset()
-                geometry, poses = sim.scene_geometry(), sim.body_poses()
-        for j in range(k):
-            tally.close_run(j)
-        return tally.row()
+                obs, info = env.reset()
+                geometry, poses, first = sim.scene_geometry(), sim.body_poses(), True
+        return records, first_frame, seconds, ext.config
     finally:
         env.close()
+
+
+def evaluate(records: list[Step], config: AtomicConfig) -> Tally:
+    """The figures of a run of steps against their ground truth."""
+    s, p, k = config.image_size, config.patch_size, config.num_points
+    tally = Tally(k)
+    anchors: list[SurfacePoints | None] = [None] * k
+    lo, hi = p // 2, p - p // 2
+    for rec in records:
+        if rec.first:
+            for j in range(k):
+                tally.close_run(j)
+            anchors = [None] * k
+        tally.steps += 1
+        valid = rec.tokens["atomic_mask"] > 0
+        pos = rec.tokens["atomic_coords"] * (s - 1)  # in o_{t-1}
+        centre = np.clip(np.rint(pos).astype(np.intp), 0, s - 1)
+        tally.valid.append(valid.mean())
+        covered = np.zeros((s, s), bool)
+        for j in np.flatnonzero(valid):
+            x, y = centre[j]
+            covered[max(0, y - lo) : y + hi, max(0, x - lo) : x + hi] = True
+        tally.cover.append((covered & rec.robot).sum() / max(rec.robot.sum(), 1))
+        if valid.any():
+            c = centre[valid]
+            truth = rec.flow[c[:, 1], c[:, 0]]
+            est = rec.tokens["atomic_flow"][valid, p // 2, p // 2]
+            tally.centre.append(np.linalg.norm(est - truth, axis=-1))
+            tally.centre_zero.append(np.linalg.norm(truth, axis=-1))
+            gt_win = _windows(rec.flow, c, p)
+            on = _windows(rec.robot, c, p)
+            diff = np.linalg.norm(rec.tokens["atomic_flow"][valid] - gt_win, axis=-1)
+            tally.robot.append(diff[on])
+            tally.robot_zero.append(np.linalg.norm(gt_win, axis=-1)[on])
+        # Tracks: the surface point each slot started on, followed exactly.
+        for j in range(k):
+            if not valid[j]:
+                tally.close_run(j)
+                anchors[j] = None
+                continue
+            if anchors[j] is not None and not rec.new[j]:
+                tally.chances += 1
+                true_xy, _ = anchors[j].positions(rec.poses, rec.geometry.camera)
+                error = float(np.linalg.norm(pos[j] - true_xy[0]))
+                tally.track.append(error)
+                if error <= CONTINUE_PX:
+                    tally.continued += 1
+                    tally.run[j] += 1
+                    continue
+            elif anchors[j] is not None:
+                tally.chances += 1  # dropped and resampled: the point was not continued
+            tally.close_run(j)
+            anchors[j] = SurfacePoints.attach(rec.geometry, rec.poses, pos[j : j + 1])
+            tally.run[j] = 1
+    for j in range(k):
+        tally.close_run(j)
+    return tally
+
+
+def clip_records(
+    records: list[Step],
+    first_frame: np.ndarray,
+    config: AtomicConfig,
+    clip_len: int,
+    seed: int,
+    masks: bool,
+) -> tuple[list[Step], float]:
+    """The same steps with tokens from bidirectional clip tracking of the rendered frames, in
+    clips of ``clip_len`` frames, with the motion foreground (as ``drp extract`` sees videos)
+    or, with ``masks``, the simulator's."""
+    ext = AtomicActionExtractor(config)
+    frames = [first_frame] + [r.frame for r in records]
+    robots = [r.robot for r in records] + [records[-1].robot]  # the last frame's: approximate
+    out: list[Step] = []
+    start, seconds = 0, 0.0
+    while start < len(records):
+        stop = min(start + clip_len - 1, len(records))
+        for t in range(start + 1, stop):
+            if records[t].first:  # an episode boundary ends the clip
+                stop = t
+                break
+        clip = np.stack(frames[start : stop + 1])
+        fg = np.stack(robots[start : stop + 1]) if masks else None
+        begin = time.perf_counter()
+        tracks, forward = clip_tracks(clip, fg, ext, seed)
+        tokens = tokens_from_tracks(tracks, forward, ext)
+        seconds += time.perf_counter() - begin
+        for i, rec in enumerate(records[start:stop]):
+            ids = tracks.point_ids
+            new = (ids[i] != ids[i - 1]) if i > 0 else np.ones(len(ids[i]), bool)
+            step_tokens = {key: tokens[key][i + 1] for key in rec.tokens}
+            out.append(dataclasses.replace(rec, tokens=step_tokens, new=new, first=i == 0))
+        start = stop
+    return out, seconds
+
+
+def measure(env_id: str, variant: str, steps: int, seed: int, noise: float) -> dict[str, float]:
+    """Figures of ``variant`` on ``env_id`` against the simulator's ground truth."""
+    if variant.startswith("clip"):
+        records, first_frame, _, config = run_env(env_id, "default", steps, seed, noise)
+        records, seconds = clip_records(
+            records, first_frame, config, CLIP_FRAMES, seed, masks=variant == "clip+fg"
+        )
+        tally = evaluate(records, config)
+    else:
+        records, _, seconds, config = run_env(env_id, variant, steps, seed, noise)
+        tally = evaluate(records, config)
+    tally.seconds = seconds
+    return tally.row()
+
+
+def corpus_persistence(
+    data: str, window: int, config: AtomicConfig, seed: int, limit: int | None
+) -> dict[str, float]:
+    """Share of (slot, window) pairs in which a slot keeps one point through ``window``
+    consecutive frames, over every window of every video of a corpus: bidirectional clip
+    tracking (``drp extract``) and the step-by-step extractor."""
+    from drp_models.corpora import discover, load_frames
+    from drp_models.extract import video_seed
+
+    records = sorted(discover(data), key=lambda r: r.id)[:limit]
+    kept = {"bidirectional": [0, 0], "online": [0, 0]}
+    seconds = {"bidirectional": 0.0, "online": 0.0}
+    frames_seen = 0
+    for record in records:
+        frames = load_frames(record, image_size=config.image_size)
+        if len(frames) < window:
+            continue
+        frames_seen += len(frames)
+        vseed = video_seed(seed, record.id)
+        begin = time.perf_counter()
+        tracks, _ = clip_tracks(frames, None, AtomicActionExtractor(config), vseed)
+        seconds["bidirectional"] += time.perf_counter() - begin
+        ids_by = {"bidirectional": tracks.point_ids}
+        online = AtomicActionExtractor(dataclasses.replace(config, clip_tracking="online"))
+        begin = time.perf_counter()
+        online.reset(frames[0], seed=vseed)
+        ids = np.full((len(frames), config.num_points), -1, np.int64)
+        counter = np.arange(config.num_points, dtype=np.int64)
+        for t in range(1, len(frames)):
+            tokens = online.step(frames[t])
+            counter = np.where(online.tracker.resampled, counter + config.num_points, counter)
+            ids[t - 1] = np.where(tokens["atomic_mask"] > 0, counter, -1)
+        seconds["online"] += time.perf_counter() - begin
+        ids_by["online"] = ids[:-1]  # the last frame has no outgoing step
+        for name, ids in ids_by.items():
+            for t0 in range(len(ids) - window + 1):
+                part = ids[t0 : t0 + window]
+                same = (part >= 0).all(axis=0) & (part == part[0]).all(axis=0)
+                kept[name][0] += int(same.sum())
+                kept[name][1] += part.shape[1]
+    return {
+        name: (a / b if b else float("nan"), 1000 * seconds[name] / max(frames_seen, 1))
+        for name, (a, b) in kept.items()
+    } | {"videos": len(records), "frames": frames_seen}
 
 
 COLUMNS = (
@@ -240,17 +383,21 @@ COLUMNS = (
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", nargs="+", default=list(drp_envs.ENV_IDS), help="env ids")
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--steps", type=int, default=150, help="steps per env and variant")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--noise", type=float, default=0.1, help="Meta-World action noise")
+    parser.add_argument("--corpus", default=None,
+                        help="also: slot persistence of drp extract over this video corpus")
+    parser.add_argument("--window", type=int, default=25, help="window length for --corpus")
+    parser.add_argument("--limit", type=int, default=None, help="first N videos of --corpus")
     args = parser.parse_args(argv)
     unknown = [e for e in args.envs if e not in drp_envs.ENV_IDS]
     if unknown or args.steps < 2:
         parser.error(f"--envs must be among {drp_envs.ENV_IDS}; --steps >= 2")
     header = f"{'env':30s} {'variant':22s} " + " ".join(f"{n:>{w}s}" for n, _, w in COLUMNS)
     print(header)
-    for env_id in args.envs:
+    for env_id in args.envs if args.variants else []:
         for variant in args.variants:
             row = measure(env_id, variant, args.steps, args.seed, args.noise)
             cells = " ".join(f"{f.format(**row):>{w}s}" for _, f, w in COLUMNS)
@@ -259,9 +406,23 @@ def main(argv: list[str] | None = None) -> int:
         f"\n(centre, robot: median end-point error, estimate/zero flow, px; track: median px; "
         f"persist: mean steps; {args.steps} steps from seed {args.seed}; {os.cpu_count()} CPUs)"
     )
+    extra = []
+    if args.corpus:
+        result = corpus_persistence(args.corpus, args.window, AtomicConfig(), args.seed,
+                                    args.limit)
+        print(f"\n{args.corpus}: {result['videos']} videos, {result['frames']} frames; slots "
+              f"keeping one point through a whole {args.window}-frame window:")
+        for name in ("bidirectional", "online"):
+            share, ms = result[name]
+            print(f"  {name:14s} {share:6.1%}   ({ms:.2f} ms a frame)")
+        ok = result["bidirectional"][0] >= 0.75
+        print(f"{'PASS' if ok else 'FAIL'}  drp extract (bidirectional) >= 75%: "
+              f"{result['bidirectional'][0]:.1%}")
+        extra = ["--corpus", args.corpus, "--window", str(args.window)]
+        extra += ["--limit", str(args.limit)] if args.limit else []
     command = shlex.join(
         ["--envs", *args.envs, "--variants", *args.variants, "--steps", str(args.steps),
-         "--seed", str(args.seed), "--noise", str(args.noise)]
+         "--seed", str(args.seed), "--noise", str(args.noise), *extra]
     )
     print(f"reproduce: MUJOCO_GL={os.environ['MUJOCO_GL']} python benchmarks/atomic_accuracy.py "
           f"{command}")

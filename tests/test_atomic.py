@@ -14,6 +14,7 @@ from drp_envs.atomic import (
     AtomicConfig,
     DISFlow,
     MotionForeground,
+    clip_tracks,
     draw_clip,
     draw_keypoints,
     empty_tokens,
@@ -165,7 +166,7 @@ def test_extract_clip_equals_reset_then_steps_bitwise():
     xs = [6 + 2 * t for t in range(8)]
     frames, masks = square_scene(xs)
     for fg in (None, masks):
-        cfg = AtomicConfig(motion_window=3)
+        cfg = AtomicConfig(motion_window=3, clip_tracking="online")
         clip = extract_clip(frames, foreground=fg, config=cfg, seed=7)
         ext = AtomicActionExtractor(cfg)
         steps = [ext.reset(frames[0], foreground=None if fg is None else fg[0], seed=7)]
@@ -408,7 +409,9 @@ def test_feature_quality_puts_new_points_on_good_features_first():
     frames = np.stack([frame, frame])
     near_checker = []
     for quality in (0.01, None):
-        cfg = AtomicConfig(num_points=4, feature_quality=quality, min_motion_std=0.0)
+        cfg = AtomicConfig(
+            num_points=4, feature_quality=quality, min_motion_std=0.0, clip_tracking="online"
+        )
         tokens = extract_clip(frames, foreground=np.stack([fg, fg]), config=cfg, seed=0)
         pix = tokens["atomic_coords"][1] * (S - 1)
         near_checker.append(np.all((pix >= 17.5) & (pix <= 29.5), axis=1).sum())
@@ -500,3 +503,51 @@ def test_flow_on_foreground_blanks_the_background_of_both_frames_only_when_both_
         np.testing.assert_array_equal(prev[grown_a], frames[0][grown_a])
         ext.step(frames[2])  # no mask for the new frame: the whole frames are used
         assert flow.seen[1][:, :19].any()
+
+
+def test_bidirectional_clip_tracking_keeps_each_slot_on_one_point_that_follows_the_motion():
+    xs = [4 + t for t in range(30)]  # the square moves 1 px right per frame
+    frames, masks = square_scene(xs)
+    cfg = AtomicConfig(num_points=8)
+    assert cfg.clip_tracking == "bidirectional"
+    ext = AtomicActionExtractor(cfg)
+    tracks, forward = clip_tracks(frames, None, ext, seed=0)  # motion foreground, as videos
+    assert forward.shape == (29, S, S, 2)
+    assert tracks.valid.all()
+    assert (tracks.point_ids == tracks.point_ids[0]).all()  # never replaced
+    start = np.rint(tracks.positions[0]).astype(int)
+    on = masks[0][start[:, 1], start[:, 0]]  # (the motion mask also holds a halo around it)
+    assert on.sum() >= 3
+    moved = tracks.positions[-1, on] - tracks.positions[0, on]
+    np.testing.assert_allclose(np.median(moved, axis=0), [29.0, 0.0], atol=1.5)
+    tokens = extract_clip(frames, config=cfg, seed=0)
+    np.testing.assert_allclose(tokens["atomic_coords"][1:], tracks.positions[:-1] / (S - 1),
+                               atol=1e-6)
+    p = cfg.patch_size
+    centre = tokens["atomic_flow"][1:, :, p // 2, p // 2]
+    np.testing.assert_allclose(np.median(centre.reshape(-1, 2), axis=0), [1.0, 0.0], atol=0.3)
+    assert not tokens["atomic_mask"][0].any() and tokens["atomic_mask"][1:].all()
+
+
+def test_bidirectional_tracking_replaces_a_point_only_where_it_is_lost():
+    # The square slides out through the right edge: points on it are lost one after another,
+    # and a slot's point changes only where its point left the frame.
+    side, steps = 16, 20
+    patch = rgb(texture(side, 1, sigma=1.5))
+    frames = np.full((steps, S, S, 3), 128, np.uint8)
+    masks = np.zeros((steps, S, S), bool)
+    for t in range(steps):
+        x = 30 + 2 * t
+        canvas = np.full((S, 2 * S, 3), 128, np.uint8)
+        canvas[22 : 22 + side, x : x + side] = patch
+        frames[t] = canvas[:, :S]
+        masks[t, 22 : 22 + side, x : min(x + side, S)] = True
+    cfg = AtomicConfig(num_points=6)
+    tracks, _ = clip_tracks(frames, masks, AtomicActionExtractor(cfg), seed=1)
+    changed = np.diff(tracks.point_ids, axis=0) != 0
+    assert changed.any()  # points left and were replaced
+    for t, k in zip(*np.nonzero(changed), strict=True):
+        assert tracks.positions[t, k, 0] + 2 > S - 1.5  # only at the border
+    ix = np.rint(tracks.positions).astype(int)
+    on = masks[np.arange(steps)[:, None], ix[..., 1], ix[..., 0]]
+    assert on[tracks.valid].mean() > 0.85  # the points stay on the square (or its border)

@@ -8,8 +8,10 @@ clips)::
     tokens = ext.reset(frame, foreground=mask_or_None, seed=episode_seed)
     tokens = ext.step(frame, foreground=mask_or_None)
     clip = extract_clip(frames, foreground=None, config=ext.config, seed=0)  # leading T axis
+    # (videos: points tracked forward and backward through the whole clip, see clip.py)
 """
 
+from drp_envs.atomic.clip import ClipTracks, track_clip
 from drp_envs.atomic.config import AtomicConfig
 from drp_envs.atomic.draw import draw_clip, draw_keypoints
 from drp_envs.atomic.extractor import (
@@ -17,8 +19,10 @@ from drp_envs.atomic.extractor import (
     AtomicActionExtractor,
     check_foreground,
     check_frame,
+    clip_tracks,
     empty_tokens,
     extract_clip,
+    tokens_from_tracks,
 )
 from drp_envs.atomic.flow import DISFlow, FlowEstimator
 from drp_envs.atomic.foreground import Foreground, MotionForeground
@@ -28,6 +32,7 @@ __all__ = [
     "ATOMIC_KEYS",
     "AtomicActionExtractor",
     "AtomicConfig",
+    "ClipTracks",
     "DISFlow",
     "FlowEstimator",
     "FlowTracker",
@@ -37,9 +42,12 @@ __all__ = [
     "PointTracker",
     "check_foreground",
     "check_frame",
+    "clip_tracks",
     "draw_clip",
     "draw_keypoints",
     "empty_tokens",
     "extract_clip",
     "make_tracker",
+    "tokens_from_tracks",
+    "track_clip",
 ]

@@ -7,6 +7,7 @@ from typing import Literal
 
 MODES = ("local", "global")
 TRACKERS = ("lk", "flow")
+CLIP_TRACKING = ("bidirectional", "online")
 
 
 def _check_int(name: str, value: object, low: int) -> None:
@@ -66,6 +67,13 @@ class AtomicConfig:
         flow_on_foreground: when the foreground of both frames is given (the simulators), the
             flow is estimated on frames whose background is blanked (black outside the masks,
             dilated by one pixel), so that the scenery cannot pull the flow of the body.
+        clip_tracking: how :func:`~drp_envs.atomic.extract_clip` (videos, ``drp extract``)
+            chooses its points. ``"bidirectional"``: the whole clip is known, so candidates are
+            tracked forward and backward through it and each slot keeps one point until it is
+            truly lost (:mod:`drp_envs.atomic.clip`); ``"online"``: the step-by-step
+            extractor of the environments, frame after frame.
+        clip_fb_tolerance: bidirectional tracking: largest forward-backward disagreement
+            (pixels, plus 10% of the motion) of a step that keeps a point.
         lk_window: side of the pyramidal Lucas-Kanade search window (odd, pixels).
         lk_levels: pyramid levels of Lucas-Kanade above the base image.
         track_max_error: largest disagreement (pixels) between a point's Lucas-Kanade
@@ -102,6 +110,8 @@ class AtomicConfig:
     tracker: Literal["lk", "flow"] = "flow"
     snap_distance: float = 2.0
     flow_on_foreground: bool = True
+    clip_tracking: Literal["bidirectional", "online"] = "bidirectional"
+    clip_fb_tolerance: float = 1.0
     lk_window: int = 9
     lk_levels: int = 1
     track_max_error: float = 2.0
@@ -131,6 +141,12 @@ class AtomicConfig:
                 f"AtomicConfig.tracker must be one of {TRACKERS}, got {self.tracker!r}"
             )
         _check_float("snap_distance", self.snap_distance, 0.0)
+        if self.clip_tracking not in CLIP_TRACKING:
+            raise ValueError(
+                f"AtomicConfig.clip_tracking must be one of {CLIP_TRACKING}, "
+                f"got {self.clip_tracking!r}"
+            )
+        _check_float("clip_fb_tolerance", self.clip_fb_tolerance, 0.0, strict=True)
         if not isinstance(self.flow_on_foreground, bool):
             raise ValueError(
                 f"AtomicConfig.flow_on_foreground must be a bool, got {self.flow_on_foreground!r}"

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from drp_envs.atomic.clip import ClipTracks, track_clip
 from drp_envs.atomic.config import AtomicConfig
 from drp_envs.atomic.flow import DISFlow, FlowEstimator
 from drp_envs.atomic.foreground import Foreground, MotionForeground
@@ -170,7 +171,7 @@ class AtomicActionExtractor:
         prev = self._prev_frame
         given = flow is not None
         if not given:
-            flow = self._estimate_flow(prev, frame, self._prev_foreground, fg_next)
+            flow = self.estimate_flow(prev, frame, self._prev_foreground, fg_next)
         if not isinstance(flow, np.ndarray) or flow.shape != (s, s, 2):
             source = "the given flow" if given else f"flow estimator {type(self.flow).__name__}"
             raise ValueError(
@@ -194,13 +195,15 @@ class AtomicActionExtractor:
         self._prev_foreground = None if fg_next is None else fg_next.copy()
         return tokens
 
-    def _estimate_flow(
+    def estimate_flow(
         self,
         prev: np.ndarray,
         frame: np.ndarray,
-        prev_fg: np.ndarray | None,
-        next_fg: np.ndarray | None,
+        prev_fg: np.ndarray | None = None,
+        next_fg: np.ndarray | None = None,
     ) -> np.ndarray:
+        """The flow model's flow ``prev -> frame``; with ``flow_on_foreground`` and both masks
+        given, on the frames blanked outside their (dilated) masks."""
         if self.config.flow_on_foreground and prev_fg is not None and next_fg is not None:
             kernel = np.ones((3, 3), np.uint8)
             keep0 = cv2.dilate(prev_fg.astype(np.uint8), kernel).astype(bool)
@@ -237,6 +240,64 @@ class AtomicActionExtractor:
         }
 
 
+def clip_tracks(
+    frames: np.ndarray,
+    foreground: np.ndarray | None,
+    extractor: AtomicActionExtractor,
+    seed: int | None = 0,
+) -> tuple[ClipTracks, np.ndarray]:
+    """Bidirectional tracks of a clip and its forward flows float32 [T-1, S, S, 2].
+
+    ``foreground``: bool [T, S, S], or None for the extractor's motion foreground (frame t from
+    the flow t -> t+1, the last frame from the flow back to the one before).
+    """
+    masks = [None] * len(frames) if foreground is None else list(foreground)
+    s = extractor.config.image_size
+    frames = [check_frame(f, s) for f in frames]
+    masks = [check_foreground(m, s) for m in masks]
+    forward, backward = [], []
+    for t in range(len(frames) - 1):
+        for out, (a, b, ma, mb) in (
+            (forward, (frames[t], frames[t + 1], masks[t], masks[t + 1])),
+            (backward, (frames[t + 1], frames[t], masks[t + 1], masks[t])),
+        ):
+            flow = np.asarray(extractor.estimate_flow(a, b, ma, mb), np.float32)
+            if flow.shape != (s, s, 2):
+                raise ValueError(
+                    f"flow estimator {type(extractor.flow).__name__} must return "
+                    f"[{s}, {s}, 2], got {flow.shape}"
+                )
+            out.append(np.clip(flow, -s, s))
+    fwd = np.stack(forward) if forward else np.zeros((0, s, s, 2), np.float32)
+    bwd = np.stack(backward) if backward else fwd
+    if foreground is None:
+        fg = [extractor.foreground(frames[t], frames[t + 1], fwd[t]) for t in range(len(fwd))]
+        last = len(frames) - 1
+        fg.append(
+            extractor.foreground(frames[last], frames[last - 1], bwd[-1])
+            if len(fwd)
+            else np.zeros((s, s), bool)
+        )
+        fg = np.stack(fg)
+    else:
+        fg = np.stack(masks)
+    return track_clip(fwd, bwd, fg, extractor.config, seed), fwd
+
+
+def tokens_from_tracks(
+    tracks: ClipTracks, forward: np.ndarray, extractor: AtomicActionExtractor
+) -> dict[str, np.ndarray]:
+    """Tokens [T, ...] of a clip from its tracks and forward flows (entry 0 all zero)."""
+    out = empty_tokens(extractor.config, len(tracks.valid))
+    for t in range(1, len(tracks.valid)):
+        tokens = extractor._local_tokens(
+            forward[t - 1], tracks.positions[t - 1], tracks.valid[t - 1]
+        )
+        for key in ATOMIC_KEYS:
+            out[key][t] = tokens[key]
+    return out
+
+
 def extract_clip(
     frames: np.ndarray,
     foreground: np.ndarray | None = None,
@@ -245,7 +306,13 @@ def extract_clip(
     *,
     extractor: AtomicActionExtractor | None = None,
 ) -> dict[str, np.ndarray]:
-    """Tokens of a whole clip: exactly :meth:`~AtomicActionExtractor.reset` then ``step``s.
+    """Tokens of a whole clip.
+
+    With ``config.clip_tracking == "bidirectional"`` (the default; local mode) the points are
+    tracked through the whole clip, forward and backward (:mod:`drp_envs.atomic.clip`); with
+    ``"online"`` (and in global mode) the result is exactly
+    :meth:`~AtomicActionExtractor.reset` then ``step``s. Either way entry t holds the flow
+    patches of o_{t-1} -> o_t around the points' positions in o_{t-1}.
 
     Args:
         frames: uint8 [T, H, W, 3], T >= 1, H = W = image_size.
@@ -272,6 +339,11 @@ def extract_clip(
             f"got {getattr(foreground, 'shape', type(foreground).__name__)}"
         )
     out = empty_tokens(ext.config, len(frames))
+    if ext.config.clip_tracking == "bidirectional" and ext.config.mode == "local":
+        if len(frames) < 2:
+            return out
+        tracks, forward = clip_tracks(frames, foreground, ext, seed)
+        return tokens_from_tracks(tracks, forward, ext)
     masks = [None] * len(frames) if foreground is None else foreground
     ext.reset(frames[0], foreground=masks[0], seed=seed)
     for t in range(1, len(frames)):
