@@ -15,6 +15,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from drp_models.atomic_write import atomic_path
+
 
 def random_policy(action_space: gym.spaces.Box, seed: int = 0) -> Callable[[Any], np.ndarray]:
     """A policy drawing uniform actions from ``action_space`` (seeded); has ``.reset()``."""
@@ -43,23 +45,25 @@ def _benchmark(env: gym.Env) -> str | None:
 
 
 def write_video(frames: list[np.ndarray], path: str | Path, fps: int = 20, scale: int = 4) -> Path:
-    """Write uint8 RGB frames [H, W, 3] to an mp4, upscaled ``scale`` x (nearest neighbour)."""
+    """Write uint8 RGB frames [H, W, 3] to an mp4 (atomically), upscaled ``scale`` x (nearest
+    neighbour)."""
     import cv2
 
     if not frames:
         raise ValueError("write_video needs at least one frame")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     first = np.asarray(frames[0])
     height, width = first.shape[0] * scale, first.shape[1] * scale
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
-    if not writer.isOpened():
-        raise RuntimeError(f"OpenCV could not open a video writer for {path}")
-    for frame in frames:
-        big = cv2.resize(np.asarray(frame, np.uint8), (width, height),
-                         interpolation=cv2.INTER_NEAREST)
-        writer.write(cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
-    writer.release()
+    with atomic_path(path) as tmp:
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps,
+                                 (width, height))
+        if not writer.isOpened():
+            raise RuntimeError(f"OpenCV could not open a video writer for {path}")
+        for frame in frames:
+            big = cv2.resize(np.asarray(frame, np.uint8), (width, height),
+                             interpolation=cv2.INTER_NEAREST)
+            writer.write(cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
+        writer.release()
     return path
 
 

@@ -10,7 +10,7 @@ Step ``t`` of an environment stores ``o_t``, the action ``a_{t-1}`` that led to 
 reset), the reward received on arriving at ``o_t`` (0 at a reset), ``is_first`` and
 ``is_terminal``.
 
-Memory (K=16, P=16, 64 x 64, 4-dim actions: 20,582 bytes a step):
+Memory (K=16, P=16, 64 x 64, 4-dim actions: 20,646 bytes a step, ``bytes_per_transition``):
 
 ==================  =============================  =========================================
 field               stored as                      sampled as
@@ -41,12 +41,15 @@ from __future__ import annotations
 
 import json
 import math
-import os
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium
 import numpy as np
+
+from drp_models.atomic_write import CorruptFileError, atomic_write
 
 FLOW_KEY = "atomic_flow"
 COORDS_KEY = "atomic_coords"
@@ -165,6 +168,9 @@ class ReplayBuffer:
         observation_space: the env's Dict space (Box entries; see the module table).
         action_dim: size of the continuous action vector.
         seq_len: T, length of sampled sequences (Table 5: 50).
+        context: steps before each window that :meth:`sample` returns as well (the sampled
+            arrays are ``context + seq_len`` long): the history the DAE reads to give a^agg of
+            the window's first steps. 0 for none.
         seed: seed of the sampling generator.
         num_envs: number of environment indices that ``add`` accepts.
         page_size: steps per lazily allocated page (default ``min(1024, capacity // num_envs)``).
@@ -179,8 +185,11 @@ class ReplayBuffer:
         seed: int = 0,
         num_envs: int = 1,
         page_size: int | None = None,
+        context: int = 0,
     ) -> None:
         capacity, num_envs, seq_len = int(capacity), int(num_envs), int(seq_len)
+        if int(context) < 0:
+            raise ValueError(f"context must be >= 0, got {context}")
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         if seq_len < 1:
@@ -197,6 +206,8 @@ class ReplayBuffer:
         self.capacity = capacity
         self.num_envs = num_envs
         self.seq_len = seq_len
+        self.context = int(context)
+        self.window = seq_len + self.context  # steps of one sampled array
         self.action_dim = int(action_dim)
         self.seed = int(seed)
         self.observation_space = observation_space
@@ -212,6 +223,7 @@ class ReplayBuffer:
             self._fields[name] = _PagedArray(rows, spec, self.page_size)
         self._pos = np.zeros(num_envs, np.int64)  # next local write index per env
         self._count = np.zeros(num_envs, np.int64)  # steps held per env
+        self._episode_step = np.zeros(num_envs, np.int64)  # index of the next step in its episode
         self._rng = np.random.default_rng(seed)
 
     def _field_specs(self) -> dict[str, _FieldSpec]:
@@ -234,6 +246,7 @@ class ReplayBuffer:
         specs["reward"] = _FieldSpec((), np.dtype(np.float32))
         specs["is_first"] = _FieldSpec((), np.dtype(bool))
         specs["is_terminal"] = _FieldSpec((), np.dtype(bool))
+        specs["episode_step"] = _FieldSpec((), np.dtype(np.int32))  # 0 at is_first
         return specs
 
     # ------------------------------------------------------------------ writing
@@ -273,6 +286,9 @@ class ReplayBuffer:
         self._fields["reward"].write(row, np.float32(reward))
         self._fields["is_first"].write(row, bool(is_first))
         self._fields["is_terminal"].write(row, bool(is_terminal))
+        step = 0 if is_first else int(self._episode_step[env_index])
+        self._fields["episode_step"].write(row, np.int32(step))
+        self._episode_step[env_index] = step + 1
         self._pos[env_index] = (self._pos[env_index] + 1) % self.env_capacity
         self._count[env_index] = min(self._count[env_index] + 1, self.env_capacity)
 
@@ -282,10 +298,10 @@ class ReplayBuffer:
 
     def num_sequences(self) -> int:
         """How many distinct length-T windows can currently be sampled."""
-        return int(np.maximum(self._count - self.seq_len + 1, 0).sum())
+        return int(np.maximum(self._count - self.window + 1, 0).sum())
 
     def sample(self, batch_size: int, dequantize: bool = True) -> dict[str, np.ndarray]:
-        """``batch_size`` sequences of ``seq_len`` consecutive steps of one environment each.
+        """``batch_size`` sequences of ``context + seq_len`` consecutive steps of one environment.
 
         Windows are drawn uniformly over all valid windows of all environments. With
         ``dequantize=False``, ``atomic_flow`` stays int8 codes and ``atomic_flow_scale``
@@ -296,11 +312,11 @@ class ReplayBuffer:
         """
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        valid = np.maximum(self._count - self.seq_len + 1, 0)
+        valid = np.maximum(self._count - self.window + 1, 0)
         total = int(valid.sum())
         if total == 0:
             raise ValueError(
-                f"cannot sample sequences of {self.seq_len} steps: the envs hold "
+                f"cannot sample sequences of {self.window} steps: the envs hold "
                 f"{self._count.tolist()} steps"
             )
         draws = self._rng.integers(total, size=batch_size)
@@ -309,7 +325,7 @@ class ReplayBuffer:
         start = draws - (ends[env] - valid[env])  # chronological offset of the window
         full = self._count[env] == self.env_capacity
         oldest = np.where(full, self._pos[env], 0)
-        local = (oldest[:, None] + start[:, None] + np.arange(self.seq_len)) % self.env_capacity
+        local = (oldest[:, None] + start[:, None] + np.arange(self.window)) % self.env_capacity
         rows = env[:, None] * self._env_stride + local
         return self._read(rows, dequantize)
 
@@ -326,7 +342,7 @@ class ReplayBuffer:
             elif key in (COORDS_KEY, MASK_KEY):
                 data = data.astype(np.float32)
             batch[key] = data
-        for key in ("action", "reward", "is_first", "is_terminal"):
+        for key in ("action", "reward", "is_first", "is_terminal", "episode_step"):
             batch[key] = self._fields[key].gather(rows)
         return batch
 
@@ -348,6 +364,8 @@ class ReplayBuffer:
             "capacity": self.capacity,
             "num_envs": self.num_envs,
             "seq_len": self.seq_len,
+            "context": self.context,
+            "episode_step": self._episode_step.tolist(),
             "action_dim": self.action_dim,
             "seed": self.seed,
             "page_size": self.page_size,
@@ -358,9 +376,8 @@ class ReplayBuffer:
         }
 
     def save(self, path: str | Path, compress: bool = False) -> None:
-        """Write the buffer to one ``.npz`` file at ``path`` (atomically, via a temporary file)."""
+        """Write the buffer to one ``.npz`` file at ``path`` (atomically: `atomic_write`)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays: dict[str, np.ndarray] = {"meta": np.array(json.dumps(self._meta()))}
         pages_per_env = self._env_stride // self.page_size
         for name, field in self._fields.items():
@@ -372,17 +389,29 @@ class ReplayBuffer:
                 used = min(used, self.page_size)
                 if used:
                     arrays[f"{name}.p{page_id}"] = page[:used]
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as f:
+        with atomic_write(path) as f:
             (np.savez_compressed if compress else np.savez)(f, **arrays)
-        os.replace(tmp, path)
 
     @classmethod
     def load(cls, path: str | Path) -> ReplayBuffer:
-        """Restore a buffer written by :meth:`save`."""
+        """Restore a buffer written by :meth:`save`; a file cut short or damaged raises
+        `CorruptFileError` naming it."""
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"no replay file at {path}")
+        try:
+            return cls._load(path)
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError) as err:
+            first = str(err).splitlines()[0] if str(err) else type(err).__name__
+            raise CorruptFileError(path, f"replay file cut short or damaged: {first}") from err
+
+    @classmethod
+    def _load(cls, path: Path) -> ReplayBuffer:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+        if magic != b"PK\x03\x04":  # every .npz is a zip archive
+            raise CorruptFileError(path, "replay file of 0 bytes" if not magic else
+                                   "not a replay file: it does not start like an .npz")
         with np.load(path, allow_pickle=False) as data:
             if "meta" not in data:
                 raise ValueError(f"{path} is not a replay file written by ReplayBuffer.save")
@@ -397,6 +426,7 @@ class ReplayBuffer:
                 seed=meta["seed"],
                 num_envs=meta["num_envs"],
                 page_size=meta["page_size"],
+                context=meta.get("context", 0),
             )
             for key in data.files:
                 if key == "meta":
@@ -406,5 +436,7 @@ class ReplayBuffer:
                 buffer._fields[name].write_rows(int(page) * buffer.page_size, values)
         buffer._pos = np.asarray(meta["pos"], np.int64)
         buffer._count = np.asarray(meta["count"], np.int64)
+        buffer._episode_step = np.asarray(meta.get("episode_step", [0] * buffer.num_envs),
+                                          np.int64)
         buffer._rng.bit_generator.state = meta["rng_state"]
         return buffer

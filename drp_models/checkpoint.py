@@ -1,10 +1,15 @@
-"""Training checkpoints: atomic save, load, find the latest one, and the RNG states they carry.
+"""Training checkpoints: atomic save, verified load, fallback to the newest good one, RNG states.
 
 A checkpoint is a dict the training loop fills (model and optimizer state dicts, the step counter,
 the data sampler's state, ...) plus, by convention, ``"rng": capture_rng_state()`` so that a run
 killed and resumed continues the same random streams. Files live in ``<run>/checkpoints/`` as
-``step-<step>.pt``; each is written to a temporary file and renamed into place (``os.replace``), so
-a kill during a save never leaves a torn checkpoint behind.
+``step-<step>.pt``, written through `drp_models.atomic_write` so that a kill during a save never
+leaves a torn checkpoint behind.
+
+Loading verifies the file (the CRC of every record of torch's zip format, then the unpickling):
+a truncated, empty or overwritten file raises `CorruptFileError`. `load_newest_good` walks a run's
+checkpoints from the newest down, sets a bad one aside (renamed ``<name>.corrupt``, never deleted)
+with a warning that names it, and returns the newest one that loads.
 
 Checkpoints are pickles (torch.save): load only files you trust, i.e. your own runs. Weights meant
 for sharing go through `drp_models.pretrained` (safetensors) instead.
@@ -12,17 +17,28 @@ for sharing go through `drp_models.pretrained` (safetensors) instead.
 
 from __future__ import annotations
 
-import os
 import random
 import re
+import warnings
+import zipfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
 
+from drp_models.atomic_write import CorruptFileError, atomic_write
+
 CHECKPOINT_DIR = "checkpoints"
+CORRUPT_SUFFIX = ".corrupt"
 _NAME = re.compile(r"^step-(\d+)\.pt$")
+_ZIP_MAGIC = b"PK\x03\x04"
+T = TypeVar("T")
+
+
+class CheckpointFallbackWarning(UserWarning):
+    """A bad checkpoint (or a file beside it) was skipped for an older one."""
 
 
 def checkpoint_path(run_dir: str | Path, step: int) -> Path:
@@ -35,30 +51,98 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
     if not isinstance(state, dict):
         raise ValueError(f"checkpoint state must be a dict, got {type(state).__name__}")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_write(path) as f:
+        torch.save(state, f)
     return path
 
 
+def verify_zip(path: str | Path, what: str) -> None:
+    """Raise `CorruptFileError` unless ``path`` is a whole zip archive whose records all match
+    their CRC (torch checkpoints and numpy ``.npz`` files are zip archives)."""
+    path = Path(path)
+    size = path.stat().st_size
+    if size == 0:
+        raise CorruptFileError(path, f"{what} of 0 bytes")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != _ZIP_MAGIC:
+        raise CorruptFileError(path, f"not a {what}: it does not start like one")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as err:
+        raise CorruptFileError(path, f"{what} cut short or damaged: {err}") from err
+    if bad is not None:
+        raise CorruptFileError(path, f"{what} damaged: record {bad!r} fails its CRC check")
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device | None = "cpu") -> dict:
-    """Read a checkpoint written by `save_checkpoint` (tensors moved to ``map_location``)."""
+    """Read a checkpoint written by `save_checkpoint` (tensors moved to ``map_location``).
+
+    Raises FileNotFoundError when there is no file, `CorruptFileError` when it cannot be read."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    # weights_only=False: checkpoints carry numpy/python RNG states and other plain objects.
-    state = torch.load(path, map_location=map_location, weights_only=False)
+    verify_zip(path, "checkpoint")
+    try:
+        # weights_only=False: checkpoints carry numpy/python RNG states and other plain objects.
+        state = torch.load(path, map_location=map_location, weights_only=False)
+    except (RuntimeError, EOFError, ValueError, KeyError, AttributeError, ImportError,
+            MemoryError, OSError) as err:
+        if isinstance(err, RuntimeError) and "device" in str(err).lower():
+            raise  # a CUDA checkpoint opened without CUDA is not a corrupt file
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise CorruptFileError(path, f"checkpoint does not unpickle: {first}") from err
+    except Exception as err:  # pickle.UnpicklingError and the like
+        raise CorruptFileError(path, f"checkpoint does not unpickle: {type(err).__name__}"
+                               ) from err
     if not isinstance(state, dict):
-        raise ValueError(f"{path} is not a drp checkpoint (expected a dict, got {type(state)})")
+        raise CorruptFileError(path, f"expected a checkpoint dict, found {type(state).__name__}")
     return state
+
+
+def set_aside(path: str | Path) -> Path:
+    """Rename a bad file to ``<name>.corrupt`` (``.corrupt-2``, ... if taken); returns the new
+    path. Listing and pruning ignore it; nothing deletes it."""
+    path = Path(path)
+    target = path.with_name(path.name + CORRUPT_SUFFIX)
+    n = 1
+    while target.exists():
+        n += 1
+        target = path.with_name(f"{path.name}{CORRUPT_SUFFIX}-{n}")
+    path.rename(target)
+    return target
+
+
+def load_newest_good(
+    run_dir: str | Path,
+    load: Callable[[Path], T],
+    set_aside_bad: bool = True,
+) -> tuple[T, Path] | None:
+    """``(load(path), path)`` of the newest checkpoint of ``run_dir`` that loads, or None when
+    the run has no checkpoint.
+
+    ``load`` reads a checkpoint (and whatever belongs to it) and raises `CorruptFileError` for a
+    bad file, which may be the checkpoint or a file beside it. Each bad file is named in a
+    `CheckpointFallbackWarning` and, with ``set_aside_bad``, renamed by `set_aside` (pass False
+    for readers that must not change the run folder); then the next older checkpoint is tried.
+    When every checkpoint is bad, `CorruptFileError` is raised for the newest one."""
+    found = list_checkpoints(run_dir)
+    first_error: CorruptFileError | None = None
+    for _, path in reversed(found):
+        try:
+            return load(path), path
+        except CorruptFileError as err:
+            first_error = first_error or err
+            action = "skipped"
+            if set_aside_bad and err.path.exists():
+                action = f"moved aside to {set_aside(err.path).name}"
+            warnings.warn(f"{err}; {action}, trying the previous checkpoint",
+                          CheckpointFallbackWarning, stacklevel=2)
+    if first_error is not None:
+        raise CorruptFileError(first_error.path, f"{first_error.problem}; no older checkpoint "
+                               f"of {run_dir} could be read either")
+    return None
 
 
 def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:

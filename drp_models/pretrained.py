@@ -17,14 +17,15 @@ differs (missing / unexpected tensors, shape mismatches, config fields).
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import safe_open
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file
+from safetensors.torch import save as safetensors_bytes
 
+from drp_models.atomic_write import CorruptFileError, write_bytes, write_text
 from drp_models.config import ModelConfig, config_from_dict, config_to_dict
 from drp_models.device import default_device
 
@@ -122,24 +123,24 @@ def save_pretrained(
     model_card: str | None = None,
 ) -> Path:
     """Write ``model`` (a DRPModel) as model.safetensors + config.json (+ model_card.md) in
-    ``directory``; returns the folder. Files are written atomically (tmp + os.replace)."""
+    ``directory``; returns the folder. Each file is written atomically (`atomic_write`), with the
+    usual file mode."""
     config = getattr(model, "config", None)
     if not isinstance(config, ModelConfig):
         raise ValueError(f"save_pretrained expects a DRPModel (with .config), got {type(model)}")
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
     model_dict = config_to_dict(config)
     # clone(): safetensors refuses tensors that share storage; the copies are independent.
     tensors = {k: v.detach().to("cpu").clone().contiguous() for k, v in model.state_dict().items()}
-    tmp = directory / f".{WEIGHTS_FILE}.tmp"
-    save_file(tensors, str(tmp), metadata={"format": FORMAT, "config": json.dumps(model_dict)})
-    os.replace(tmp, directory / WEIGHTS_FILE)
+    # Serialised in memory and written by atomic_write: safetensors' own save_file makes 0600
+    # files and reports a full disk as its own error.
+    write_bytes(directory / WEIGHTS_FILE, safetensors_bytes(
+        tensors, metadata={"format": FORMAT, "config": json.dumps(model_dict)}))
     meta = {"format": FORMAT, "version": FORMAT_VERSION, "model": model_dict, "extra": extra or {}}
-    tmp = directory / f".{CONFIG_FILE}.tmp"
-    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str) + "\n")
-    os.replace(tmp, directory / CONFIG_FILE)
+    write_text(directory / CONFIG_FILE, json.dumps(meta, indent=2, sort_keys=True, default=str)
+               + "\n")
     if model_card is not None:
-        (directory / MODEL_CARD_FILE).write_text(model_card)
+        write_text(directory / MODEL_CARD_FILE, model_card)
     return directory
 
 
@@ -156,6 +157,20 @@ def read_pretrained_config(name_or_path: str | Path) -> dict[str, Any]:
     if not isinstance(meta, dict) or meta.get("format") != FORMAT or "model" not in meta:
         raise ValueError(f"{path} is not a DRP pre-trained config (expected format {FORMAT!r})")
     return meta
+
+
+def _read_weights(weights: Path, metadata_only: bool = False) -> Any:
+    """The stored config string (``metadata_only``) or every tensor of a model.safetensors;
+    a file cut short or damaged raises `CorruptFileError` naming it."""
+    try:
+        if metadata_only:
+            with safe_open(str(weights), framework="pt") as f:
+                return (f.metadata() or {}).get("config")
+        return load_file(str(weights), device="cpu")
+    except (SafetensorError, OSError, ValueError) as err:
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise CorruptFileError(weights, f"safetensors file cut short or damaged: {first}"
+                               ) from err
 
 
 def load_pretrained(
@@ -186,8 +201,7 @@ def load_pretrained(
     meta = read_pretrained_config(folder)
     weights = folder / WEIGHTS_FILE
     problems = []
-    with safe_open(str(weights), framework="pt") as f:
-        stored = (f.metadata() or {}).get("config")
+    stored = _read_weights(weights, metadata_only=True)
     if stored is not None:
         diffs = config_differences(meta["model"], json.loads(stored))
         if diffs:
@@ -205,7 +219,7 @@ def load_pretrained(
             problems.append("config fields differ from the expected config (expected != file): "
                             + "; ".join(diffs))
     model = DRPModel(cfg)
-    tensors = load_file(str(weights), device="cpu")
+    tensors = _read_weights(weights)
     problems += state_differences(model.state_dict(), tensors)
     if problems:
         raise PretrainedMismatchError(

@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from drp_models.atomic_write import as_write_error, atomic_path, ensure_folder, write_text
+
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 VIDEO_DIR = "videos"
@@ -97,12 +99,15 @@ class RunLogger:
         self._file = None
         if not self.is_writer:
             return
-        self.logdir.mkdir(parents=True, exist_ok=True)
+        ensure_folder(self.logdir)
         if config is not None:
             self.write_config(config)
         if resume_step is not None:
             self._truncate_after(resume_step)
-        self._file = open(self.logdir / METRICS_FILE, "a", encoding="utf-8")
+        try:
+            self._file = open(self.logdir / METRICS_FILE, "a", encoding="utf-8")
+        except OSError as err:
+            raise as_write_error(err, self.logdir / METRICS_FILE) from err
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
@@ -114,10 +119,8 @@ class RunLogger:
         path = self.logdir / CONFIG_FILE
         if not self.is_writer:
             return path
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(dict(config), indent=2, sort_keys=True, default=str) + "\n")
-        os.replace(tmp, path)
-        return path
+        return write_text(path, json.dumps(dict(config), indent=2, sort_keys=True, default=str)
+                          + "\n")
 
     def _truncate_after(self, step: int) -> None:
         """Rewrite metrics.jsonl keeping only entries with ``step <= step``."""
@@ -125,9 +128,7 @@ class RunLogger:
         if not path.exists():
             return
         kept = [e for e in read_metrics(self.logdir) if int(e.get("step", 0)) <= step]
-        tmp = path.with_suffix(".jsonl.tmp")
-        tmp.write_text("".join(json.dumps(e) + "\n" for e in kept))
-        os.replace(tmp, path)
+        write_text(path, "".join(json.dumps(e) + "\n" for e in kept))
 
     def log(self, step: int, metrics: Mapping[str, Any]) -> None:
         """Append one entry {"step", "time", **metrics} and write each metric to TensorBoard."""
@@ -158,12 +159,13 @@ class RunLogger:
         import cv2
 
         out = self.logdir / VIDEO_DIR / f"{name.replace('/', '_')}-{int(step):09d}.mp4"
-        out.parent.mkdir(parents=True, exist_ok=True)
         height, width = frames.shape[1:3]
-        writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
-        for frame in frames:
-            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-        writer.release()
+        with atomic_path(out) as tmp:
+            writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps,
+                                     (width, height))
+            for frame in frames:
+                writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+            writer.release()
         if self._writer is not None:
             pick = np.linspace(0, len(frames) - 1, num=min(8, len(frames))).round().astype(int)
             strip = np.concatenate(list(frames[pick]), axis=1)  # [H, n*W, 3]

@@ -1,6 +1,7 @@
 """save_pretrained / load_pretrained: exact round trip, components, mismatch and name errors."""
 
 import json
+import os
 import shutil
 
 import pytest
@@ -159,3 +160,38 @@ def test_shipped_weights_load_by_name_and_run():
         out = dae(batch["atomic_flow"], batch["atomic_coords"], batch["atomic_mask"])
     assert a_agg.shape == (b, t, model.config.dae.dim) and torch.isfinite(a_agg).all()
     torch.testing.assert_close(out.mat, a_agg)
+
+
+def test_weights_get_the_usual_file_mode(saved):
+    _, folder = saved
+    umask = os.umask(0)
+    os.umask(umask)
+    for name in ("model.safetensors", "config.json", "model_card.md"):
+        assert (folder / name).stat().st_mode & 0o777 == 0o666 & ~umask, name
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.0])
+def test_truncated_weights_are_one_line_naming_the_file(saved, keep):
+    from drp_models.atomic_write import CorruptFileError
+
+    _, folder = saved
+    weights = folder / "model.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes(data[: int(len(data) * keep)])
+    with pytest.raises(CorruptFileError) as info:
+        load_pretrained(folder, device="cpu")
+    message = str(info.value)
+    assert message.startswith(f"{weights} is unreadable (safetensors file cut short")
+    assert len(message.splitlines()) == 1
+
+
+def test_cli_finetune_with_truncated_weights_is_one_line(saved, tmp_path, capsys):
+    from agents.cli import main
+
+    _, folder = saved
+    weights = folder / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:5000])
+    assert main(["finetune", "--env", "DRP/Reach-v0", "--pretrained", str(folder), "--steps",
+                 "1", "--logdir", str(tmp_path / "run")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and f"{weights} is unreadable" in lines[0]

@@ -107,3 +107,30 @@ def test_rng_state_round_trip_through_a_checkpoint(tmp_path):
     assert torch.equal(expected[0], got[0])
     assert np.array_equal(expected[1], got[1])
     assert expected[2] == got[2]
+
+
+def test_load_verifies_the_file_and_newest_good_falls_back(tmp_path):
+    import warnings
+
+    from drp_models.atomic_write import CorruptFileError
+    from drp_models.checkpoint import CheckpointFallbackWarning, load_newest_good
+
+    for step in (1, 2, 3):
+        save_checkpoint(checkpoint_path(tmp_path, step), {"step": step, "w": torch.ones(50)})
+    newest = checkpoint_path(tmp_path, 3)
+    data = bytearray(newest.read_bytes())
+    data[len(data) // 2] ^= 0x01  # one bit: torch.load alone would not notice
+    newest.write_bytes(bytes(data))
+    with pytest.raises(CorruptFileError, match="fails its CRC check"):
+        load_checkpoint(newest)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        state, path = load_newest_good(tmp_path, load_checkpoint, set_aside_bad=False)
+    assert state["step"] == 2 and newest.exists()  # skipped, left in place
+    assert [w.category for w in caught] == [CheckpointFallbackWarning]
+    with pytest.warns(CheckpointFallbackWarning, match="moved aside"):
+        state, path = load_newest_good(tmp_path, load_checkpoint)
+    assert path == checkpoint_path(tmp_path, 2) and not newest.exists()
+    assert newest.with_name(newest.name + ".corrupt").is_file()
+    assert latest_checkpoint(tmp_path) == path
+    assert load_newest_good(tmp_path / "empty", load_checkpoint) is None
