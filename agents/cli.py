@@ -25,6 +25,13 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from drp_models.command_errors import (
+    one_line_warnings,
+    report,
+    report_interrupt,
+    user_error_message,
+)
+
 # (module, function) pairs that register other packages' subcommands.
 EXTERNAL_COMMANDS: tuple[tuple[str, str], ...] = (
     ("drp_envs.cli", "add_commands"),
@@ -41,8 +48,7 @@ class UsageError(ValueError):
 
 
 def _fail(command: str, message: str) -> int:
-    print(f"drp {command}: error: {message}", file=sys.stderr)
-    return 2
+    return report(command, message)
 
 
 def parse_overrides(pairs: Sequence[str]) -> dict[str, str]:
@@ -72,6 +78,15 @@ def _check_env_id(env_id: str) -> None:
         raise UsageError(f"unknown environment {env_id!r}; DRP environments: {', '.join(ENV_IDS)}")
 
 
+def _check_device(name: str | None) -> None:
+    from drp_models.device_arg import parse_device
+
+    try:
+        parse_device(name)
+    except ValueError as err:
+        raise UsageError(f"--device: {err}") from err
+
+
 def _check_pretrained(path: str) -> None:
     from drp_models.pretrained import resolve_pretrained
 
@@ -97,28 +112,35 @@ def _finetune(args: argparse.Namespace) -> int:
     from agents.variants import get_variant
 
     try:
-        variant = get_variant(args.variant)
+        variant = get_variant(args.variant or "drp")
         if args.steps < 0:
             raise UsageError(f"--steps must be >= 0, got {args.steps}")
-        if args.num_envs < 1:
+        if args.num_envs is not None and args.num_envs < 1:
             raise UsageError(f"--num-envs must be >= 1, got {args.num_envs}")
+        if args.eval_episodes < 1:
+            raise UsageError(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
         overrides = parse_overrides(args.set or [])
         _check_env_id(args.env)
-        if variant.pretrained and args.pretrained is None:
+        _check_device(args.device)
+        seed = 0 if args.seed is None else args.seed
+        logdir = Path(args.logdir) if args.logdir else default_logdir(variant.name, args.env,
+                                                                       seed)
+        from drp_models.checkpoint import list_checkpoints
+
+        resuming = bool(list_checkpoints(logdir))  # the run's own variant and weights
+        if variant.pretrained and args.pretrained is None and not resuming:
             raise UsageError(
                 f"variant {variant.name!r} needs --pretrained PATH (a folder written by "
                 "drp pretrain); only 'scratch' runs without one"
             )
         if args.pretrained is not None:
             _check_pretrained(args.pretrained)
-        logdir = Path(args.logdir) if args.logdir else default_logdir(variant.name, args.env,
-                                                                       args.seed)
         from agents.finetuner import Finetuner
 
         finetuner = Finetuner.from_env(
             args.env,
             pretrained=args.pretrained,
-            variant=variant.name,
+            variant=args.variant,
             preset=args.preset,
             seed=args.seed,
             logdir=logdir,
@@ -128,11 +150,29 @@ def _finetune(args: argparse.Namespace) -> int:
         )
     except (ValueError, FileNotFoundError) as err:  # bad input, found before any training
         return _fail("finetune", str(err))
-    if finetuner.env_steps:
-        print(f"resuming {logdir} at env step {finetuner.env_steps}")
-    finetuner.train(args.steps, progress=not args.quiet)
-    result = finetuner.evaluate(episodes=args.eval_episodes)
-    _print_result(result, f"{args.env} {variant.name} seed {args.seed} after {args.steps} steps")
+    from agents.run_checks import no_update_reason
+
+    try:
+        if finetuner.env_steps:
+            print(f"resuming {logdir} at env step {finetuner.env_steps}")
+        for change in finetuner.resume_changes:
+            if change["env_step"] == finetuner.env_steps:
+                print(f"applied on resume: {change['field']} {change['from']!r} -> "
+                      f"{change['to']!r}")
+        try:
+            finetuner.train(args.steps, progress=not args.quiet)
+        except KeyboardInterrupt as err:
+            return report_interrupt("finetune", err, f" (env step {finetuner.env_steps}, "
+                                    f"run folder {logdir})")
+        reason = no_update_reason(finetuner)
+        if reason is not None:
+            print(f"drp finetune: note: {reason}", file=sys.stderr)
+        result = finetuner.evaluate(episodes=args.eval_episodes)
+    finally:
+        finetuner.close()
+    ft = finetuner
+    _print_result(result, f"{ft.env_id} {ft.variant.name} seed {ft.seed} after {ft.env_steps} "
+                  f"steps ({ft.updates} updates)")
     print(f"run folder: {logdir}")
     return 0
 
@@ -148,14 +188,18 @@ def _add_finetune(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--env", required=True, help="environment id, e.g. DRP/Reach-v0")
     parser.add_argument("--pretrained", default=None,
                         help="pre-trained folder or shipped name (not needed for scratch)")
-    parser.add_argument("--variant", default="drp", help="drp (default), scratch, ipv, no-dyn, "
-                        "no-coord-emb, no-temp-emb, no-intra, no-inter, global-flow, mlp-adapter")
+    parser.add_argument("--variant", default=None, help="drp (default; a resumed run keeps its "
+                        "own), scratch, ipv, no-dyn, no-coord-emb, no-temp-emb, no-intra, "
+                        "no-inter, global-flow, mlp-adapter")
     parser.add_argument("--steps", type=int, required=True, help="total env steps to train to")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=None,
+                        help="default 0 (a resumed run keeps its own)")
     parser.add_argument("--logdir", default=None,
                         help="run folder (default runs/<variant>-<task>-seed<S>)")
-    parser.add_argument("--preset", choices=("small", "paper"), default="small")
-    parser.add_argument("--num-envs", type=int, default=1, help="parallel training envs")
+    parser.add_argument("--preset", choices=("small", "paper", "tiny"), default=None,
+                        help="default small (a resumed run keeps its own)")
+    parser.add_argument("--num-envs", type=int, default=None,
+                        help="parallel training envs (default 1; a resumed run keeps its own)")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override a FinetuneConfig field (repeatable)")
     parser.add_argument("--eval-episodes", type=int, default=10)
@@ -165,6 +209,31 @@ def _add_finetune(sub: argparse._SubParsersAction) -> None:
 
 
 # ---------------------------------------------------------------------------------------- eval
+def _env_for(env_id: str, finetuner: object) -> object:
+    """The evaluation env ``env_id`` made with the checkpoint's settings (atomic-action K and P,
+    evaluation episode length); refused when its actions or pixels differ from the
+    checkpoint's."""
+    import gymnasium as gym
+
+    from agents.finetuner import make_env
+
+    env = make_env(env_id, finetuner.env_kwargs, finetuner.config.eval_episode_steps)
+    actions, space = env.action_space, env.observation_space
+    want = finetuner.observation_space["pixels"].shape
+    got = (space["pixels"].shape if isinstance(space, gym.spaces.Dict) and "pixels" in space.spaces
+           else None)
+    problem = None
+    if not isinstance(actions, gym.spaces.Box) or actions.shape != (finetuner.action_dim,):
+        problem = (f"{env_id!r} has actions {actions}, the checkpoint's policy acts in "
+                   f"{finetuner.action_dim} dimensions ({finetuner.env_id!r})")
+    elif got != want:
+        problem = f"{env_id!r} emits pixels {got}, the checkpoint reads {want}"
+    if problem is not None:
+        env.close()
+        raise UsageError(problem)
+    return env
+
+
 def _eval(args: argparse.Namespace) -> int:
     try:
         if args.episodes < 1:
@@ -175,6 +244,7 @@ def _eval(args: argparse.Namespace) -> int:
             raise UsageError("--random needs --env ID")
         if args.env is not None:
             _check_env_id(args.env)
+        _check_device(args.device)
         if not args.random and not Path(args.checkpoint).exists():
             raise UsageError(f"no checkpoint at {args.checkpoint}")
         from agents.evaluation import random_policy, run_episodes
@@ -190,15 +260,22 @@ def _eval(args: argparse.Namespace) -> int:
             path = Path(args.checkpoint)
             from agents.finetuner import Finetuner
 
-            finetuner = Finetuner.load(path, device=args.device)
+            # The agent alone: no replay is read, nothing in the run folder is changed.
+            finetuner = Finetuner.load(path, device=args.device, with_replay=False)
             policy = finetuner.policy()
             # The run's own evaluation env keeps its settings (e.g. eval_episode_steps).
-            env_id = args.env or finetuner.eval_env
+            env_id = finetuner.eval_env
+            if args.env is not None and args.env != finetuner.env_id:
+                env_id = _env_for(args.env, finetuner)
             label = f"{args.env or finetuner.env_id} {path}"
     except (ValueError, FileNotFoundError) as err:
         return _fail("eval", str(err))
-    result = run_episodes(env_id, policy, episodes=args.episodes, seed=args.seed,
-                          video_path=args.video)
+    try:
+        result = run_episodes(env_id, policy, episodes=args.episodes, seed=args.seed,
+                              video_path=args.video)
+    finally:
+        if not isinstance(env_id, str):
+            env_id.close()
     _print_result(result, label)
     if args.video:
         print(f"video: {args.video}")
@@ -229,7 +306,7 @@ def _plot(args: argparse.Namespace) -> int:
                         band=args.band)
     except ValueError as err:
         return _fail("plot", str(err))
-    print(f"wrote {out}")
+    print(f"wrote {out}")  # the path written (with .png added when --out has no suffix)
     return 0
 
 
@@ -262,13 +339,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``drp`` command; returns the exit code."""
+    """Entry point of the ``drp`` command; returns the exit code.
+
+    Errors the user can act on, wherever a command meets them (a run folder in use, an
+    unreadable file, a full disk, a read-only folder), are one line and exit code 2
+    (`drp_models.command_errors`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "func", None) is None:
         parser.print_help(sys.stderr)
         return 2
-    code = args.func(args)
+    try:
+        with one_line_warnings():
+            code = args.func(args)
+    except KeyboardInterrupt as err:
+        return report_interrupt(args.command, err)
+    except Exception as err:
+        message = user_error_message(err)
+        if message is None:
+            raise
+        return report(args.command, message)
     return int(code or 0)
 
 

@@ -46,8 +46,15 @@ import drp_envs  # noqa: F401  (registers the DRP/* ids)
 from agents.behavior import ActorCritic
 from agents.config import FinetuneConfig
 from agents.evaluation import run_episodes
-from agents.persistence import read_run, restore_run, save_run
+from agents.persistence import (
+    apply_resume_changes,
+    read_run,
+    restore_run,
+    resume_changes,
+    save_run,
+)
 from agents.replay import ReplayBuffer
+from agents.run_checks import check_episode_lengths
 from agents.variants import (
     Variant,
     check_atomic_shapes,
@@ -58,6 +65,9 @@ from agents.variants import (
 from agents.world_model import FilterState, WorldModel
 from drp_models.checkpoint import latest_checkpoint
 from drp_models.device import default_device
+from drp_models.device_arg import parse_device
+from drp_models.run_lock import RunLock
+from drp_models.stop_signals import stop_on_signals, stop_requested
 
 
 def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None,
@@ -182,71 +192,105 @@ class Finetuner:
         cls,
         env_id: str,
         pretrained: str | Path | None = None,
-        variant: str = "drp",
-        preset: str = "small",
-        seed: int = 0,
+        variant: str | None = None,
+        preset: str | None = None,
+        seed: int | None = None,
         logdir: str | Path | None = None,
-        num_envs: int = 1,
+        num_envs: int | None = None,
         device: torch.device | str | None = None,
         **overrides: Any,
     ) -> Finetuner:
         """Build a run for ``env_id``; resume it if ``logdir`` holds a checkpoint.
 
-        Every check (unknown variant, env without the observations the variant reads, a
-        pre-trained folder that is not a DRP checkpoint or does not match the variant) raises
-        ``ValueError`` here, before any training. ``overrides`` are FinetuneConfig fields (strings
-        are converted); a resumed run keeps its stored config.
+        Every check (unknown variant or device, env without the observations the variant reads,
+        a pre-trained folder that is not a DRP checkpoint or does not match the variant, episode
+        lengths beyond the task's) raises ``ValueError`` here, before any training.
+        ``overrides`` are FinetuneConfig fields (strings are converted). ``variant``,
+        ``preset``, ``seed`` and ``num_envs`` default to "drp", "small", 0 and 1 for a new run.
+
+        A resumed run keeps its stored settings: the arguments given (those left as None are
+        not compared) must agree with them, else `agents.persistence.ResumeMismatchError` lists
+        the differences; logging/evaluation/checkpoint intervals are applied and recorded.
+        ``logdir`` is locked for this process until :meth:`close` (`drp_models.run_lock`).
         """
-        v = get_variant(variant)
-        config = FinetuneConfig.for_env(env_id, preset, **overrides)
-        if logdir is not None and latest_checkpoint(logdir) is not None:
-            ft = cls.load(logdir, device=device)
-            if ft.env_id != env_id or ft.variant.name != v.name:
-                raise ValueError(
-                    f"{logdir} holds a run of {ft.env_id!r} / variant {ft.variant.name!r}, not "
-                    f"{env_id!r} / {v.name!r}: use another logdir"
-                )
-            differ = sorted(k for k in overrides
-                            if getattr(config, k) != getattr(ft.config, k))
-            if differ:
-                warnings.warn(f"resuming {logdir}: its stored config is used; the overrides "
-                              f"{differ} differ from it and are ignored", stacklevel=2)
-            return ft
-        model, source = None, None
-        if v.pretrained:
-            if pretrained is None:
-                raise ValueError(
-                    f"variant {v.name!r} needs a pre-trained DRP model (pretrained=PATH or a "
-                    f"shipped name); variant 'scratch' trains without one"
-                )
-            model, source = load_pretrained_for(v, pretrained, device), str(pretrained)
-        elif pretrained is not None:
-            warnings.warn(f"variant {v.name!r} uses no pre-trained model; ignoring {pretrained}",
-                          stacklevel=2)
-        ft = cls(env_id, config, v, model, seed=seed, logdir=logdir, num_envs=num_envs,
-                 device=device, pretrained_source=source)
+        v = get_variant("drp" if variant is None else variant)
+        config = FinetuneConfig.for_env(env_id, preset or "small", **overrides)
+        device = parse_device(device)
+        lock = RunLock(logdir) if logdir is not None else None
+        try:
+            if logdir is not None and latest_checkpoint(logdir) is not None:
+                ft = cls.load(logdir, device=device)
+                try:
+                    if ft.env_id != env_id or variant is not None and ft.variant.name != v.name:
+                        raise ValueError(
+                            f"{logdir} holds a run of {ft.env_id!r} / variant "
+                            f"{ft.variant.name!r}, not {env_id!r} / {v.name!r}: use another "
+                            "logdir"
+                        )
+                    apply_resume_changes(ft, resume_changes(ft, pretrained, preset, seed,
+                                                            num_envs, overrides))
+                except BaseException:
+                    ft.close()
+                    raise
+                lock.release()  # ft holds the folder through its own lock (taken by load)
+                return ft
+            check_episode_lengths(config, env_id)
+            model, source = None, None
+            if v.pretrained:
+                if pretrained is None:
+                    raise ValueError(
+                        f"variant {v.name!r} needs a pre-trained DRP model (pretrained=PATH or a "
+                        f"shipped name); variant 'scratch' trains without one"
+                    )
+                model, source = load_pretrained_for(v, pretrained, device), str(pretrained)
+            elif pretrained is not None:
+                warnings.warn(f"variant {v.name!r} uses no pre-trained model; ignoring "
+                              f"{pretrained}", stacklevel=2)
+            ft = cls(env_id, config, v, model, seed=0 if seed is None else seed, logdir=logdir,
+                     num_envs=1 if num_envs is None else num_envs, device=device,
+                     pretrained_source=source)
+        except BaseException:
+            if lock is not None:
+                lock.release()
+            raise
+        ft._run_lock, ft.resume_changes = lock, []
         return ft
 
     @classmethod
     def load(cls, path: str | Path, device: torch.device | str | None = None,
              with_replay: bool = True) -> Finetuner:
-        """Rebuild a run from a checkpoint file or from a logdir (its latest checkpoint).
+        """Rebuild a run from a checkpoint file or from a logdir (its newest good checkpoint:
+        a damaged one is set aside with a warning, see `agents.persistence.read_run`).
 
-        ``with_replay=False`` skips reading the replay file (enough to evaluate the policy; the
-        replay stays empty, so do not resume training from such an instance)."""
-        state, path, logdir = read_run(path)
-        variant = get_variant(state["variant"])
-        config = FinetuneConfig.from_dict(state["config"])
-        model = None
-        if state["model_config"] is not None:
-            from drp_models.config import config_from_dict
-            from drp_models.model import DRPModel
+        With its replay (to train on) the run folder is locked for this process until
+        :meth:`close`. ``with_replay=False`` skips reading the replay file (enough to evaluate
+        the policy; the replay stays empty, so do not resume training from such an instance),
+        takes no lock and changes nothing in the folder."""
+        device = parse_device(device)
+        given = Path(path)
+        folder = given if given.is_dir() else (
+            given.parent.parent if given.parent.name == "checkpoints" else None)
+        lock = RunLock(folder) if with_replay and folder is not None else None
+        try:
+            state, path, logdir, replay = read_run(path, with_replay=with_replay,
+                                                   set_aside_bad=lock is not None)
+            variant = get_variant(state["variant"])
+            config = FinetuneConfig.from_dict(state["config"])
+            model = None
+            if state["model_config"] is not None:
+                from drp_models.config import config_from_dict
+                from drp_models.model import DRPModel
 
-            model = DRPModel(config_from_dict(state["model_config"]))
-        ft = cls(state["env_id"], config, variant, model, seed=state["seed"], logdir=logdir,
-                 num_envs=state["num_envs"], device=device,
-                 pretrained_source=state.get("pretrained_source"))
-        restore_run(ft, state, path.parent / state["replay_file"] if with_replay else None)
+                model = DRPModel(config_from_dict(state["model_config"]))
+            ft = cls(state["env_id"], config, variant, model, seed=state["seed"], logdir=logdir,
+                     num_envs=state["num_envs"], device=device,
+                     pretrained_source=state.get("pretrained_source"))
+            restore_run(ft, state, replay)
+        except BaseException:
+            if lock is not None:
+                lock.release()
+            raise
+        ft._run_lock = lock
         return ft
 
     def _open_logger(self) -> None:
@@ -259,14 +303,20 @@ class Finetuner:
         self._logger = RunLogger(self.logdir, self.run_config(), resume_step=self.env_steps)
 
     def run_config(self) -> dict[str, Any]:
-        """What config.json records about this run."""
+        """What config.json records about this run (with torch's thread count, which changes
+        the numbers, and the settings changed on resume)."""
         return {"env_id": self.env_id, "variant": self.variant.name, "seed": self.seed,
                 "num_envs": self.num_envs, "pretrained": self.pretrained_source,
-                "finetune": self.config.to_dict()}
+                "finetune": self.config.to_dict(), "torch_threads": torch.get_num_threads(),
+                "resume_changes": list(getattr(self, "resume_changes", []))}
 
     # ----------------------------------------------------------------------- Algorithm 2
+    @stop_on_signals
     def train(self, steps: int, progress: bool = True) -> dict[str, Any]:
-        """Run Algorithm 2 until ``env_steps`` reaches ``steps`` (total, over resumes)."""
+        """Run Algorithm 2 until ``env_steps`` reaches ``steps`` (total, over resumes).
+
+        SIGINT / SIGTERM end the loop after the current step; the run saves its checkpoint and
+        `drp_models.stop_signals.RunInterrupted` is raised."""
         cfg = self.config
         if self._without_replay:
             raise ValueError("this Finetuner was loaded with with_replay=False: it cannot train")
@@ -277,7 +327,7 @@ class Finetuner:
         count = 0
         bar = tqdm(total=steps, initial=min(self.env_steps, steps), disable=not progress,
                    desc=f"finetune {self.env_id} [{self.variant.name}]", unit="step")
-        while self.env_steps < steps:
+        while self.env_steps < steps and stop_requested() is None:
             prefill = self.env_steps < cfg.prefill
             if prefill:  # random exploration (Table 5)
                 action = self._action_rng.uniform(self.action_space.low, self.action_space.high,
@@ -454,6 +504,8 @@ class Finetuner:
         if self._logger is not None:
             self._logger.close()
             self._logger = None
+        if getattr(self, "_run_lock", None) is not None:
+            self._run_lock.release()
 
     def __repr__(self) -> str:
         return (f"Finetuner(env={self.env_id!r}, variant={self.variant.name!r}, "

@@ -1,9 +1,18 @@
-"""Saving and restoring a fine-tuning run: checkpoint files, pruning, and the restore of counters.
+"""Saving and restoring a fine-tuning run: checkpoint files, pruning, the restore of counters,
+and the check of the arguments a run is resumed with.
 
 A run folder's ``checkpoints/`` holds ``step-<env_steps>.pt`` (models, optimizers, RNG states,
 counters: :func:`finetuner_state`) beside ``replay-<env_steps>.npz`` (the replay buffer); the
 newest two pairs are kept. :class:`agents.finetuner.Finetuner` calls these functions from its
-``save`` and ``load``.
+``save``, ``load`` and ``from_env``.
+
+Reading a run folder takes its newest checkpoint whose files both load: a checkpoint or replay
+file that is cut short or damaged is set aside (``<name>.corrupt``) with a warning naming it, and
+the previous pair is used (`drp_models.checkpoint.load_newest_good`).
+
+Resuming with arguments that differ from the stored run (`resume_changes`) is an error listing
+the differences, except for the bookkeeping fields of :data:`APPLIED_ON_RESUME`, which are applied
+and recorded in the run's ``resume_changes`` (config.json and the checkpoints).
 """
 
 from __future__ import annotations
@@ -11,13 +20,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from agents.config import FinetuneConfig
 from agents.replay import ReplayBuffer
 from drp_models.checkpoint import (
     capture_rng_state,
     checkpoint_path,
-    latest_checkpoint,
     list_checkpoints,
     load_checkpoint,
+    load_newest_good,
     restore_rng_state,
     save_checkpoint,
 )
@@ -27,6 +37,14 @@ if TYPE_CHECKING:
 
 CHECKPOINT_FORMAT = "drp-finetune"
 KEEP_CHECKPOINTS = 2
+# FinetuneConfig fields a resumed run takes from the new arguments: they change when the run
+# logs, evaluates and saves, not what it learns.
+APPLIED_ON_RESUME = ("eval_every", "eval_episodes", "eval_video", "log_every", "checkpoint_every")
+_LISTED = 8  # differences spelled out in an error; the rest are counted
+
+
+class ResumeMismatchError(ValueError):
+    """A run folder is resumed with arguments that contradict the stored run."""
 
 
 def replay_file_name(env_steps: int) -> str:
@@ -61,6 +79,7 @@ def finetuner_state(ft: Finetuner, replay_file: str) -> dict[str, Any]:
         "action_rng": ft._action_rng.bit_generator.state,
         "rng": capture_rng_state(),
         "replay_file": replay_file,
+        "resume_changes": list(getattr(ft, "resume_changes", [])),
     }
 
 
@@ -93,32 +112,43 @@ def prune_checkpoints(logdir: Path, keep: int = KEEP_CHECKPOINTS) -> None:
             p.unlink(missing_ok=True)
 
 
-def read_run(path: str | Path) -> tuple[dict[str, Any], Path, Path | None]:
-    """(checkpoint state, checkpoint file, run folder or None) of a checkpoint file or folder."""
+def read_run(path: str | Path, with_replay: bool = True, set_aside_bad: bool = True
+             ) -> tuple[dict[str, Any], Path, Path | None, ReplayBuffer | None]:
+    """(checkpoint state, checkpoint file, run folder or None, replay or None) of a checkpoint
+    file or of a run folder.
+
+    A folder gives its newest checkpoint whose files load (see the module docstring; with
+    ``set_aside_bad`` False bad files are skipped but not renamed, for readers such as
+    ``drp eval`` that must not change the folder). A file is read as it is: no fallback.
+    ``with_replay=False`` reads no replay."""
     path = Path(path)
-    logdir = None
+
+    def load(ckpt: Path) -> tuple[dict[str, Any], ReplayBuffer | None]:
+        state = load_checkpoint(ckpt, map_location="cpu")
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{ckpt} is not a DRP fine-tuning checkpoint")
+        replay = ReplayBuffer.load(ckpt.parent / state["replay_file"]) if with_replay else None
+        return state, replay
+
     if path.is_dir():
-        logdir = path
-        found = latest_checkpoint(path)
+        found = load_newest_good(path, load, set_aside_bad=set_aside_bad)
         if found is None:
             raise ValueError(f"{path} holds no checkpoint (expected checkpoints/step-*.pt)")
-        path = found
-    state = load_checkpoint(path, map_location="cpu")
-    if state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a DRP fine-tuning checkpoint")
-    if logdir is None and path.parent.name == "checkpoints":
-        logdir = path.parent.parent
-    return state, path, logdir
+        (state, replay), ckpt = found
+        return state, ckpt, path, replay
+    state, replay = load(path)
+    logdir = path.parent.parent if path.parent.name == "checkpoints" else None
+    return state, path, logdir, replay
 
 
-def restore_run(ft: Finetuner, state: dict[str, Any], replay_path: Path | None) -> None:
+def restore_run(ft: Finetuner, state: dict[str, Any], replay: ReplayBuffer | None) -> None:
     """Load a checkpoint's weights, optimizers, counters and RNG states into ``ft``.
 
-    ``replay_path`` None leaves the replay empty and marks ``ft`` as evaluation-only."""
+    ``replay`` None leaves the replay empty and marks ``ft`` as evaluation-only."""
     ft.world_model.load_state_dict_all(state["world_model"])
     ft.behavior.load_state_dict_all(state["behavior"])
-    if replay_path is not None:
-        ft.replay = ReplayBuffer.load(replay_path)
+    if replay is not None:
+        ft.replay = replay
     else:
         ft._without_replay = True
     ft.env_steps = int(state["env_steps"])
@@ -127,4 +157,82 @@ def restore_run(ft: Finetuner, state: dict[str, Any], replay_path: Path | None) 
     ft.warmed_up = bool(state["warmed_up"])
     ft._credit = int(state["credit"])
     ft._action_rng.bit_generator.state = state["action_rng"]
+    ft.resume_changes = list(state.get("resume_changes", []))
     restore_rng_state(state["rng"])
+
+
+def _same_pretrained(stored: str | None, given: str | Path) -> bool:
+    if stored is None:
+        return False
+    if str(stored) == str(given):
+        return True
+    from drp_models.pretrained import resolve_pretrained
+
+    try:
+        return resolve_pretrained(stored).resolve() == resolve_pretrained(given).resolve()
+    except (FileNotFoundError, ValueError):
+        return False
+
+
+def resume_changes(
+    ft: Finetuner,
+    pretrained: str | Path | None = None,
+    preset: str | None = None,
+    seed: int | None = None,
+    num_envs: int | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> dict[str, tuple[Any, Any]]:
+    """The config changes to apply to ``ft`` (a run just loaded) for the arguments given to
+    resume it, as ``{field: (stored, given)}``; only :data:`APPLIED_ON_RESUME` fields can be
+    among them.
+
+    An argument left as None is not compared. ``preset`` compares the whole config it gives
+    (with ``overrides``); without it only the ``overrides`` fields are. Any other difference
+    raises `ResumeMismatchError` listing every one."""
+    problems: list[str] = []
+    if seed is not None and int(seed) != ft.seed:
+        problems.append(f"seed: run {ft.seed}, given {seed}")
+    if num_envs is not None and int(num_envs) != ft.num_envs:
+        problems.append(f"num_envs: run {ft.num_envs}, given {num_envs}")
+    if (pretrained is not None and ft.variant.pretrained
+            and not _same_pretrained(ft.pretrained_source, pretrained)):
+        problems.append(f"pretrained: run {ft.pretrained_source}, given {pretrained}")
+    overrides = dict(overrides or {})
+    stored = ft.config.to_dict()
+    if preset is not None:
+        given = FinetuneConfig.for_env(ft.env_id, preset, **overrides).to_dict()
+        compared = sorted(given)
+    else:
+        given = FinetuneConfig.from_dict({**stored, **overrides}).to_dict()
+        compared = sorted(overrides)
+    applied: dict[str, tuple[Any, Any]] = {}
+    fields = []
+    for name in compared:
+        if given[name] == stored[name]:
+            continue
+        if name in APPLIED_ON_RESUME:
+            applied[name] = (stored[name], given[name])
+        else:
+            fields.append(f"{name}: run {stored[name]!r}, given {given[name]!r}")
+    if fields:
+        where = f" (from --preset {preset})" if preset is not None else ""
+        listed = "; ".join(fields[:_LISTED])
+        more = f"; and {len(fields) - _LISTED} more" if len(fields) > _LISTED else ""
+        problems.append(f"config{where}: {listed}{more}")
+    if problems:
+        raise ResumeMismatchError(
+            f"{ft.logdir} holds a run that these arguments contradict ({'; '.join(problems)}): "
+            "leave them out to resume it as it is, pass the run's values (its config.json), or "
+            "use another --logdir"
+        )
+    return applied
+
+
+def apply_resume_changes(ft: Finetuner, changes: dict[str, tuple[Any, Any]]) -> None:
+    """Set the fields `resume_changes` allowed on ``ft.config`` and record each one (env step,
+    field, old and new value) in ``ft.resume_changes``, which checkpoints and config.json keep."""
+    records = list(getattr(ft, "resume_changes", []))
+    for name, (old, new) in sorted(changes.items()):
+        setattr(ft.config, name, new)
+        records.append({"env_step": ft.env_steps, "field": name, "from": old, "to": new})
+    ft.resume_changes = records

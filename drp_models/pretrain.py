@@ -33,6 +33,8 @@ import os
 import random
 import sys
 import time
+import types
+import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,15 +51,25 @@ from drp_models.checkpoint import (
     checkpoint_path,
     latest_checkpoint,
     load_checkpoint,
+    load_newest_good,
     prune_checkpoints,
     restore_rng_state,
     save_checkpoint,
 )
+from drp_models.command_errors import report, report_interrupt, user_error_message
 from drp_models.config import ModelConfig, config_from_dict, config_to_dict, get_preset
 from drp_models.device import autocast, default_device
+from drp_models.device_arg import parse_device
 from drp_models.pretrained import config_differences, save_pretrained
-from drp_models.runs import RunLogger, read_metrics
+from drp_models.run_lock import RunLock
+from drp_models.runs import CONFIG_FILE, RunLogger, read_metrics
+from drp_models.stop_signals import stop_on_signals, stop_requested
 
+CHECKPOINT_FORMAT = "drp-pretrain"
+# PretrainConfig fields a resumed run takes from the new arguments (how long it runs, how often it
+# logs and saves, where it runs); any other difference from the stored run is an error.
+APPLIED_ON_RESUME = ("steps", "log_every", "save_every", "keep_checkpoints", "progress",
+                     "device", "amp")
 SCHEDULES = ("sequential", "joint")
 DECONSTRUCT = ("deconstruct",)
 RECOMPOSE = ("recompose",)
@@ -363,14 +375,82 @@ def _model_card(cfg: PretrainConfig, step: int, atomic: Any) -> str:
     )
 
 
+def _refuse_other_runs(logdir: Path) -> None:
+    """A fine-tuning run folder is not a pre-training one: refuse it before writing anything."""
+    config = logdir / CONFIG_FILE
+    try:
+        stored = json.loads(config.read_text()) if config.is_file() else {}
+    except (OSError, json.JSONDecodeError):
+        stored = {}
+    if isinstance(stored, dict) and "finetune" in stored:
+        raise ValueError(f"{logdir} is a fine-tuning run folder (drp finetune), not a "
+                         "pre-training one: use another --logdir")
+
+
+def _read_checkpoint(path: Path, device: torch.device) -> dict:
+    state = load_checkpoint(path, map_location=device)
+    if state.get("format", CHECKPOINT_FORMAT) != CHECKPOINT_FORMAT or "model" not in state:
+        raise ValueError(f"{path} is not a pre-training checkpoint (format "
+                         f"{state.get('format')!r}): use another --logdir")
+    return state
+
+
+def resume_changes(stored: dict[str, Any], cfg: PretrainConfig, logdir: Path
+                   ) -> dict[str, tuple[Any, Any]]:
+    """``{field: (stored, given)}`` of the :data:`APPLIED_ON_RESUME` fields that ``cfg`` changes
+    in the stored run's config; any other difference raises ValueError listing them all."""
+    given = cfg.to_dict()
+    applied, problems = {}, []
+    for name in sorted(set(given) - {"model"}):
+        old, new = stored.get(name), given[name]
+        if old == new:
+            continue
+        if name in APPLIED_ON_RESUME:
+            applied[name] = (old, new)
+        else:
+            problems.append(f"{name}: run {old!r}, given {new!r}")
+    if problems:
+        raise ValueError(f"{logdir} holds a run that these arguments contradict "
+                         f"({'; '.join(problems)}): pass the run's values (its config.json) or "
+                         "use a new --logdir")
+    return applied
+
+
+def _stop_agreed(ctx: _Dist, device: torch.device) -> bool:
+    """Whether a SIGINT / SIGTERM came (to any rank: all of them stop at the same step)."""
+    asked = stop_requested() is not None
+    if not ctx.enabled:
+        return asked
+    flag = torch.tensor([float(asked)], device=device)
+    dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+    return bool(flag.item() > 0)
+
+
 # ----------------------------------------------------------------------------- Algorithm 1
 
 
+@stop_on_signals
 def pretrain(cfg: PretrainConfig, logdir: str | Path) -> Path:
-    """Run (or resume) DRP pre-training; returns the folder of the final pre-trained weights."""
+    """Run (or resume) DRP pre-training; returns the folder of the final pre-trained weights.
+
+    ``logdir`` is locked for the run's life (`drp_models.run_lock`). Resuming with a config that
+    differs from the stored run's is an error listing the differences, except for the fields of
+    :data:`APPLIED_ON_RESUME`, which are applied and recorded (``resume_changes`` in
+    config.json). SIGINT / SIGTERM save a checkpoint at the current step and raise
+    `drp_models.stop_signals.RunInterrupted` (no final weights are written)."""
+    logdir = Path(logdir)
+    lock = RunLock(logdir) if int(os.environ.get("RANK", "0")) == 0 else None
+    try:
+        return _pretrain(cfg, logdir)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _pretrain(cfg: PretrainConfig, logdir: Path) -> Path:
     from drp_models.model import DRPModel
 
-    logdir = Path(logdir)
+    _refuse_other_runs(logdir)
     ctx = _init_distributed()
     device = _pick_device(cfg, ctx)
     if cfg.batch_size % ctx.world_size:
@@ -390,13 +470,21 @@ def pretrain(cfg: PretrainConfig, logdir: str | Path) -> Path:
     sampler = _open_sampler(cfg, model_cfg, logdir, ctx)
 
     step = 0
-    resume = latest_checkpoint(logdir)
-    if resume is not None:
-        state = load_checkpoint(resume, map_location=device)
+    resume_log: list[dict[str, Any]] = []
+    # the newest checkpoint that loads; a damaged one is set aside (by rank 0) with a warning
+    found = load_newest_good(logdir, lambda path: _read_checkpoint(path, device),
+                             set_aside_bad=ctx.rank == 0)
+    if found is not None:
+        state = found[0]
         diffs = config_differences(state["model_config"], config_to_dict(model_cfg))
         if diffs:
             raise ValueError(f"{logdir} holds a run of another model ({'; '.join(diffs)}); "
                              "use a new --logdir")
+        resume_log = list(state.get("resume_changes", []))
+        for name, (old, new) in resume_changes(state.get("pretrain_config", {}), cfg,
+                                               logdir).items():
+            resume_log.append({"step": int(state["step"]), "field": name, "from": old,
+                               "to": new})
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         step = int(state["step"])
@@ -414,7 +502,9 @@ def pretrain(cfg: PretrainConfig, logdir: str | Path) -> Path:
             losses, device_ids=[device.index] if device.type == "cuda" else None,
             find_unused_parameters=True,  # each stage of the schedule trains part of the model
         )
-    logger = RunLogger(logdir, config=cfg.to_dict(), resume_step=step, rank=ctx.rank)
+    logger = RunLogger(logdir, config={**cfg.to_dict(), "torch_threads": torch.get_num_threads(),
+                                       "resume_changes": resume_log},
+                       resume_step=step, rank=ctx.rank)
     amp = autocast(device) if cfg.amp else contextlib.nullcontext()
     local_batch = cfg.batch_size // ctx.world_size
     bar = tqdm(total=cfg.steps, initial=step, desc="pretrain", unit="step",
@@ -430,14 +520,15 @@ def pretrain(cfg: PretrainConfig, logdir: str | Path) -> Path:
             raise RuntimeError(f"DDP ranks hold different parameters at step {at}")
         if ctx.rank == 0:
             save_checkpoint(checkpoint_path(logdir, at), {
+                "format": CHECKPOINT_FORMAT,
                 "step": at, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                 "model_config": config_to_dict(model_cfg), "pretrain_config": cfg.to_dict(),
-                "world_size": ctx.world_size, "ranks": ranks,
+                "world_size": ctx.world_size, "ranks": ranks, "resume_changes": resume_log,
             })
             prune_checkpoints(logdir, keep=cfg.keep_checkpoints)
 
     model.train()
-    while step < cfg.steps:  # Line 3: for every iteration
+    while step < cfg.steps and not _stop_agreed(ctx, device):  # Line 3: for every iteration
         # Line 4: randomly sample videos o_{1:T} ~ D (pixels + their atomic actions).
         batch = _to_device(sampler.sample(local_batch), device)
         # Lines 5-8 (flow, foreground mask M_1, K tracked keypoints, patches u_t^k) are not redone
@@ -473,6 +564,13 @@ def pretrain(cfg: PretrainConfig, logdir: str | Path) -> Path:
     bar.close()
 
     out = logdir / "pretrained"
+    if step < cfg.steps:  # stopped by a signal: keep the step reached, not final weights
+        if latest_checkpoint(logdir) != checkpoint_path(logdir, step) or ctx.rank != 0:
+            save(step)
+        logger.close()
+        if ctx.owns_group:
+            dist.destroy_process_group()
+        return out
     if ctx.rank == 0:
         atomic = dataclasses.asdict(sampler.config)
         save_pretrained(model, out, extra={"atomic": atomic, "steps": step,
@@ -497,21 +595,43 @@ def _parse_value(text: str) -> Any:
         return text
 
 
+def _typed_value(key: str, text: str, kind: Any) -> Any:
+    """``text`` parsed as JSON and checked against the field's type (int, float, bool, str)."""
+    value = _parse_value(text)
+    kinds = typing.get_args(kind) if isinstance(kind, types.UnionType) else (kind,)
+    if value is None and type(None) in kinds:
+        return None
+    if bool in kinds and isinstance(value, bool):
+        return value
+    if int in kinds and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if float in kinds and isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value)
+    if str in kinds and isinstance(value, str):
+        return value
+    names = " or ".join(getattr(k, "__name__", str(k)) for k in kinds)
+    raise ValueError(f"--set {key}={text}: expected {names}, got {type(value).__name__} "
+                     f"{value!r}")
+
+
 def apply_overrides(cfg: ModelConfig, assignments: Sequence[str]) -> ModelConfig:
-    """Apply ``section.field=value`` (or ``field=value``) assignments to a model config."""
+    """Apply ``section.field=value`` (or ``field=value``) assignments to a model config; a value
+    of the wrong type (``rssm.deter=1.5``) or an unknown section or field is a ValueError."""
     for item in assignments:
         key, sep, text = item.partition("=")
         if not sep:
             raise ValueError(f"--set expects key=value, got {item!r}")
         part, _, name = key.rpartition(".")
-        target = getattr(cfg, part) if part else cfg
-        if part not in ("", "dae", "rssm", "image") or not dataclasses.is_dataclass(target):
+        if part not in ("", "dae", "rssm", "image"):
             raise ValueError(f"--set {key}: the section must be dae, rssm or image")
-        fields = {f.name for f in dataclasses.fields(target)}
+        target = getattr(cfg, part) if part else cfg
+        hints = typing.get_type_hints(type(target))
+        fields = {f.name for f in dataclasses.fields(target)
+                  if not dataclasses.is_dataclass(hints.get(f.name))}
         if name not in fields:
             raise ValueError(f"--set {key}: unknown field; {part or 'model'} fields: "
                              f"{', '.join(sorted(fields))}")
-        new = dataclasses.replace(target, **{name: _parse_value(text)})
+        new = dataclasses.replace(target, **{name: _typed_value(key, text, hints[name])})
         cfg = dataclasses.replace(cfg, **{part: new}) if part else new
     return cfg
 
@@ -534,12 +654,21 @@ def config_from_args(args: argparse.Namespace) -> PretrainConfig:
 
 
 def _run(args: argparse.Namespace) -> int:
-    """``drp pretrain``: bad input (config, data, logdir) is one line on stderr and exit code 2."""
+    """``drp pretrain``: bad input (config, data, logdir, device), a run folder in use, an
+    unreadable checkpoint, a full disk are one line on stderr and exit code 2; SIGINT / SIGTERM
+    save a checkpoint and exit with 128 + the signal number."""
     try:
+        parse_device(args.device)
         out = pretrain(config_from_args(args), args.logdir)
     except (ValueError, FileNotFoundError) as err:
-        print(f"drp pretrain: error: {err}", file=sys.stderr)
-        return 2
+        return report("pretrain", str(err))
+    except KeyboardInterrupt as err:
+        return report_interrupt("pretrain", err, f" (run folder {args.logdir})")
+    except Exception as err:
+        message = user_error_message(err)
+        if message is None:
+            raise
+        return report("pretrain", message)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"pre-trained weights: {out}")
     return 0
