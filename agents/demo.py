@@ -121,7 +121,23 @@ def run_demo(
     return result
 
 
+def _check_arguments(args: argparse.Namespace) -> str | None:
+    """What is wrong with the command line, or None."""
+    if args.steps < 1:
+        return f"--steps must be >= 1, got {args.steps}"
+    if args.episodes < 1:
+        return f"--episodes must be >= 1, got {args.episodes}"
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        return f"--out {args.out} is a file; give a folder for the demo's outputs"
+    return None
+
+
 def _run(args: argparse.Namespace) -> int:
+    problem = _check_arguments(args)
+    if problem is not None:
+        from drp_models.command_errors import report
+
+        return report("demo", problem)
     r = run_demo(args.out, steps=args.steps, episodes=args.episodes, seed=args.seed)
     spread = np.std(r["agent_returns"]), np.std(r["random_returns"])
     print(f"\n{r['env']} after {r['env_steps']} env steps ({r['updates']} updates, "

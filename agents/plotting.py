@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drp_models.atomic_write import atomic_write
 from drp_models.runs import CONFIG_FILE, METRICS_FILE, read_metrics
 
 _SEED_SUFFIX = re.compile(r"[-_.](?:seed|s)[-_=]?\d+$")
@@ -57,6 +58,30 @@ def _lookup(config: dict, key: str) -> object | None:
             return None
         value = value[part]
     return value
+
+
+def check_label_by(runs: list[Path], label_by: str | Callable[[Path, dict], str]) -> None:
+    """Refuse config keys of ``label_by`` that no run's config.json holds (a typo would
+    otherwise fall back to the run names without a word)."""
+    if callable(label_by) or label_by == "name":
+        return
+    configs = [_config(run) for run in runs]
+    missing = [key.strip() for key in label_by.split(",")
+               if all(_lookup(config, key.strip()) is None for config in configs)]
+    if missing:
+        known = sorted({key for config in configs for key in config})
+        raise ValueError(f"--label-by: no run's config has {', '.join(map(repr, missing))}; "
+                         f"use 'name' or config keys such as {', '.join(known) or '(none)'}")
+
+
+def output_path(out_png: str | Path) -> Path:
+    """Where a figure asked for at ``out_png`` is written: ``.png`` is added when the name has
+    no suffix; an existing folder is refused."""
+    out = Path(out_png)
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a folder; give the image file to write, e.g. "
+                         f"{out / 'curves.png'}")
+    return out if out.suffix else out.with_name(out.name + ".png")
 
 
 def run_label(run: Path, label_by: str | Callable[[Path, dict], str] = "name") -> str:
@@ -118,7 +143,8 @@ def plot_runs(
 
     Args:
         logdirs: run folders, or folders holding run folders.
-        out_png: the image to write (parent folders are created).
+        out_png: the image to write (parent folders are created; ``.png`` is added to a
+            name without a suffix, and the path written is returned).
         metric: the metrics.jsonl key to plot.
         label_by: ``"name"`` (folder name without seed), config key(s) such as ``"variant"`` or
             ``"variant,env_id"`` (dotted keys reach nested fields), or a callable.
@@ -127,13 +153,16 @@ def plot_runs(
         title: figure title (default: the metric).
 
     Raises:
-        ValueError: no run folder found, or no run logged ``metric``.
+        ValueError: no run folder found, no run logged ``metric``, a ``label_by`` key no run
+            has, or ``out_png`` is a folder.
     """
     if band not in BANDS:
         raise ValueError(f"band must be one of {BANDS}, got {band!r}")
+    out = output_path(out_png)
     runs = find_runs(logdirs)
     if not runs:
         raise ValueError(f"no run folders (with {METRICS_FILE}) under {list(map(str, logdirs))}")
+    check_label_by(runs, label_by)
     groups: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     for run in runs:
         curve = run_curve(run, metric, x)
@@ -167,8 +196,12 @@ def plot_runs(
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
     fig.tight_layout()
-    out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
+    fmt = out.suffix.lstrip(".").lower()
+    if fmt not in fig.canvas.get_supported_filetypes():
+        plt.close(fig)
+        raise ValueError(f"--out {out}: matplotlib cannot write {fmt!r} files; supported: "
+                         f"{', '.join(sorted(fig.canvas.get_supported_filetypes()))}")
+    with atomic_write(out) as f:
+        fig.savefig(f, format=fmt)
     plt.close(fig)
     return out

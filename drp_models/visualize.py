@@ -7,12 +7,15 @@
 - :func:`tsne_figure`: t-SNE of the recomposed motion representations a^agg, one point per clip
   (a^agg averaged over the clip's steps), coloured by clip label (Fig. 14).
 
-``drp visualize --checkpoint PATH --data CACHE_OR_VIDEOS --out DIR`` writes all three.
+``drp visualize --checkpoint PATH --data CACHE_OR_VIDEOS --out DIR`` writes all three. Raw videos
+are extracted into ``--cache-dir`` (default ``DIR/atomic-cache``), never into the data folder,
+which may be read-only. Bad input is one ``drp visualize: error: ...`` line and exit code 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -23,12 +26,22 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from drp_models.atomic_write import atomic_write  # noqa: E402
+from drp_models.command_errors import report, user_error_message  # noqa: E402
 from drp_models.dataset import ClipSampler  # noqa: E402
 from drp_models.device import default_device  # noqa: E402
 from drp_models.model import DRPModel  # noqa: E402
 from drp_models.networks import postprocess  # noqa: E402
 
 FRAME_KEYS = ("pixels", "atomic_flow", "atomic_coords", "atomic_mask", "is_first")
+CACHE_DIR = "atomic-cache"  # inside the output folder: where raw videos are extracted
+
+
+def _save_png(fig: plt.Figure, out_png: Path) -> Path:
+    with atomic_write(out_png) as f:
+        fig.savefig(f, format="png", dpi=120)
+    plt.close(fig)
+    return out_png
 
 
 def _to_device(batch: dict, device: torch.device) -> dict:
@@ -55,10 +68,7 @@ def _image_grid(rows: Sequence[np.ndarray], row_labels: Sequence[str], out_png: 
         ax.set_ylabel(label, rotation=0, ha="right", va="center", fontsize=8)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=120)
-    plt.close(fig)
-    return out_png
+    return _save_png(fig, out_png)
 
 
 @torch.no_grad()
@@ -101,6 +111,19 @@ def reconstruction_figure(model: DRPModel, batch: dict, out_png: str | Path) -> 
     return _image_grid(rows, labels, Path(out_png), "image reconstruction (Fig. 16)")
 
 
+def _wanted_labels(sampler: ClipSampler, labels: Sequence[str] | None) -> list[str]:
+    """``labels`` (default: all of the corpus), checked against the corpus."""
+    present = sorted({lab for lab in sampler.labels if lab is not None})
+    if not present:
+        raise ValueError("the corpus has no clip labels (a labels.json beside the videos), so "
+                         "there is nothing to colour the t-SNE by")
+    wanted = present if labels is None else list(labels)
+    missing = [lab for lab in wanted if lab not in present]
+    if missing or not wanted:
+        raise ValueError(f"labels {missing or wanted} not in the corpus; it has: {present}")
+    return wanted
+
+
 @torch.no_grad()
 def clip_motion_features(
     model: DRPModel, sampler: ClipSampler, labels: Sequence[str] | None = None,
@@ -114,11 +137,7 @@ def clip_motion_features(
     if model.config.action_source != "mat":
         raise ValueError("the t-SNE of a^agg needs a model with a DAE (action_source='mat')")
     rng = np.random.default_rng(seed)
-    present = sorted({lab for lab in sampler.labels if lab is not None})
-    wanted = present if labels is None else list(labels)
-    missing = [lab for lab in wanted if lab not in present]
-    if missing or not wanted:
-        raise ValueError(f"labels {missing or wanted} not in the corpus; it has: {present}")
+    wanted = _wanted_labels(sampler, labels)
     device = next(model.parameters()).device
     t = sampler.seq_len
     feats, out_labels = [], []
@@ -162,11 +181,7 @@ def tsne_figure(
     ax.set_title("t-SNE of recomposed motion representations a^agg (Fig. 14)", fontsize=9)
     ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0), markerscale=1.3)
     fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=120)
-    plt.close(fig)
-    return out_png
+    return _save_png(fig, Path(out_png))
 
 
 def visualize(
@@ -180,38 +195,80 @@ def visualize(
     seq_len: int = 25,
     seed: int = 0,
     device: torch.device | str | None = None,
+    cache_dir: str | Path | None = None,
 ) -> dict[str, Path]:
-    """Write ``open_loop.png``, ``reconstruction.png`` and ``tsne.png`` into ``out_dir``."""
-    from drp_models.pretrained import load_pretrained
+    """Write ``open_loop.png``, ``reconstruction.png`` and ``tsne.png`` into ``out_dir``.
 
-    device = torch.device(device) if device is not None else default_device()
+    ``data`` is an atomic-action cache or raw videos, extracted into ``cache_dir`` (default
+    ``out_dir/atomic-cache``). Bad arguments raise ValueError / FileNotFoundError before any
+    work."""
+    from drp_models.device_arg import parse_device
+    from drp_models.pretrained import load_pretrained, resolve_pretrained
+
+    out = Path(out_dir)
+    _check_arguments(out, data, num_clips, context_steps, clips_per_label, seq_len)
+    device = parse_device(device) if device is not None else default_device()
+    resolve_pretrained(checkpoint)
     model = load_pretrained(checkpoint, device=device)
-    sampler = ClipSampler.from_data(data, seq_len=seq_len, seed=seed)
+    cache = Path(cache_dir) if cache_dir is not None else out / CACHE_DIR
+    sampler = ClipSampler.from_data(data, cache_dir=cache, seq_len=seq_len, seed=seed)
     if sampler.config.tokens_per_frame != model.config.dae.num_points:
         raise ValueError(
             f"the clips carry {sampler.config.tokens_per_frame} tokens per frame but the model "
             f"expects {model.config.dae.num_points}"
         )
+    labelled = any(lab is not None for lab in sampler.labels)
+    if labels is not None:
+        _wanted_labels(sampler, labels)  # a typo fails before any figure is drawn
     batch = sampler.sample(num_clips)
-    out = Path(out_dir)
     paths = {
         "open_loop": open_loop_figure(model, batch, out / "open_loop.png", context_steps),
         "reconstruction": reconstruction_figure(model, batch, out / "reconstruction.png"),
     }
-    if model.config.action_source == "mat":
+    if model.config.action_source == "mat" and (labelled or labels is not None):
         feats, labs = clip_motion_features(model, sampler, labels, clips_per_label, seed)
         paths["tsne"] = tsne_figure(feats, labs, out / "tsne.png", seed)
+    elif model.config.action_source == "mat":
+        warnings.warn(f"the clips of {data} carry no labels (a labels.json beside the videos): "
+                      "no t-SNE figure", stacklevel=2)
     return paths
 
 
-def _run(args: argparse.Namespace) -> None:
-    paths = visualize(
-        args.checkpoint, args.data, args.out, num_clips=args.clips,
-        context_steps=args.context, labels=args.labels, clips_per_label=args.clips_per_label,
-        seq_len=args.seq_len, seed=args.seed,
-    )
+def _check_arguments(out: Path, data: str | Path, num_clips: int, context_steps: int,
+                     clips_per_label: int, seq_len: int) -> None:
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; give a folder for the figures")
+    if not Path(data).exists():
+        raise FileNotFoundError(f"--data {data} does not exist")
+    if num_clips < 1:
+        raise ValueError(f"--clips must be >= 1, got {num_clips}")
+    if clips_per_label < 1:
+        raise ValueError(f"--clips-per-label must be >= 1, got {clips_per_label}")
+    if seq_len < 2:
+        raise ValueError(f"--seq-len must be >= 2, got {seq_len}")
+    if not 1 <= context_steps < seq_len:
+        raise ValueError(f"--context must be in [1, --seq-len={seq_len}), got {context_steps}")
+
+
+def _run(args: argparse.Namespace) -> int:
+    """``drp visualize``: bad input is one line on stderr and exit code 2."""
+    try:
+        paths = visualize(
+            args.checkpoint, args.data, args.out, num_clips=args.clips,
+            context_steps=args.context, labels=args.labels,
+            clips_per_label=args.clips_per_label, seq_len=args.seq_len, seed=args.seed,
+            device=args.device, cache_dir=args.cache_dir,
+        )
+    except (ValueError, FileNotFoundError) as err:
+        return report("visualize", str(err).splitlines()[0] if str(err) else repr(err))
+    except Exception as err:
+        message = user_error_message(err)
+        if message is None:
+            raise
+        return report("visualize", message)
     for name, path in paths.items():
         print(f"{name}: {path}")
+    return 0
 
 
 def add_command(subparsers: argparse._SubParsersAction) -> None:
@@ -228,4 +285,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--clips-per-label", type=int, default=40)
     p.add_argument("--seq-len", type=int, default=25, help="frames per clip (T)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cache-dir", default=None,
+                   help=f"where raw videos are extracted (default OUT/{CACHE_DIR})")
+    p.add_argument("--device", default=None, help="default: cuda if available, else cpu")
     p.set_defaults(func=_run)

@@ -57,3 +57,30 @@ def test_missing_metric_and_missing_folder(tmp_path):
         plot_runs([run], tmp_path / "x.png", metric="eval/return")
     with pytest.raises(ValueError, match="no such run folder"):
         plot_runs([tmp_path / "nope"], tmp_path / "x.png")
+
+
+def test_label_by_a_key_no_run_has_is_an_error(tmp_path):
+    write_run(tmp_path, "a-seed0", "drp", 0)
+    with pytest.raises(ValueError, match=r"--label-by: no run's config has 'varaint'; .*variant"):
+        plot_runs([tmp_path], tmp_path / "x.png", label_by="varaint")
+
+
+def test_out_without_suffix_gets_png_and_a_folder_is_refused(tmp_path):
+    write_run(tmp_path / "runs", "a-seed0", "drp", 0)
+    out = plot_runs([tmp_path / "runs"], tmp_path / "out")
+    assert out == tmp_path / "out.png" and out.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="is a folder"):
+        plot_runs([tmp_path / "runs"], tmp_path / "runs")
+    with pytest.raises(ValueError, match="cannot write 'xyz' files"):
+        plot_runs([tmp_path / "runs"], tmp_path / "curves.xyz")
+
+
+def test_cli_prints_the_path_it_wrote(tmp_path, capsys, monkeypatch):
+    from agents.cli import main
+
+    write_run(tmp_path / "runs", "a-seed0", "drp", 0)
+    monkeypatch.chdir(tmp_path)
+    assert main(["plot", "runs", "--out", "out"]) == 0
+    assert capsys.readouterr().out.strip() == "wrote out.png" and (tmp_path / "out.png").is_file()
+    assert main(["plot", "runs", "--label-by", "varaint"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1

@@ -74,3 +74,51 @@ def test_cli_parses_visualize():
     add_command(parser.add_subparsers(dest="cmd"))
     args = parser.parse_args(["visualize", "--checkpoint", "c", "--data", "d", "--out", "o"])
     assert args.func is not None and args.clips == 4
+
+
+def test_raw_videos_are_extracted_into_the_output_folder_not_the_data(tmp_path):
+    videos = tmp_path / "videos"
+    for i, direction in enumerate((1, -1, 1, -1)):
+        write_video(videos / f"clip{i}.mp4", _moving_square(direction, seed=i), fps=10)
+    torch.manual_seed(0)
+    ckpt = save_pretrained(DRPModel(get_preset("small")), tmp_path / "pretrained")
+    with pytest.warns(UserWarning, match="no t-SNE figure"):
+        paths = visualize(ckpt, videos, tmp_path / "out", num_clips=1, context_steps=3,
+                          clips_per_label=1, seq_len=10, device="cpu")
+    assert sorted(p.name for p in videos.iterdir()) == [f"clip{i}.mp4" for i in range(4)]
+    assert (tmp_path / "out" / "atomic-cache" / "meta.json").is_file()
+    assert paths["open_loop"].is_file()
+
+
+def _bad_input(argv, capsys) -> str:
+    from agents.cli import main
+
+    assert main(["visualize", *argv]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1, lines
+    return lines[0]
+
+
+@pytest.mark.parametrize("change, needle", [
+    ({"--checkpoint": "/no/such/weights"}, "unknown pre-trained model '/no/such/weights'"),
+    ({"--data": "/no/such/data"}, "--data /no/such/data does not exist"),
+    ({"--clips": "0"}, "--clips must be >= 1"),
+    ({"--context": "10"}, "--context must be in [1, --seq-len=10)"),
+    ({"--seq-len": "1"}, "--seq-len must be >= 2"),
+    ({"--labels": "up"}, "not in the corpus"),
+    ({"--device": "bogus"}, "unknown device 'bogus'"),
+])
+def test_bad_input_is_one_line(corpus_and_model, tmp_path, capsys, change, needle):
+    cache, ckpt = corpus_and_model
+    args = {"--checkpoint": str(ckpt), "--data": str(cache), "--out": str(tmp_path / "o"),
+            "--seq-len": "10", "--context": "3", "--clips-per-label": "2", "--device": "cpu"}
+    args.update(change)
+    assert needle in _bad_input([x for kv in args.items() for x in kv], capsys)
+
+
+def test_out_that_is_a_file_is_one_line(corpus_and_model, tmp_path, capsys):
+    cache, ckpt = corpus_and_model
+    (tmp_path / "file").write_text("x")
+    line = _bad_input(["--checkpoint", str(ckpt), "--data", str(cache), "--out",
+                       str(tmp_path / "file")], capsys)
+    assert "is a file" in line
