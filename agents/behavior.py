@@ -16,6 +16,10 @@ Details:
   detached states and targets. The world-model loss does not involve the actor at all.
 - No termination in DMCR / Meta-World: the discount is the constant gamma.
 - Target critic: a copy of the critic, refreshed every ``target_update_every`` updates.
+- Return normalisation (``return_norm``, DreamerV3): the actor's lambda-returns are divided by
+  max(1, S), S an EMA (decay 0.99) of the 5th-95th percentile range of the batch's returns, so
+  that the entropy term of Eq. 12 keeps its weight whatever the reward scale. The critic still
+  regresses the raw returns (Eq. 11). ``return_norm=False`` is Eq. 12 as written.
 """
 
 from __future__ import annotations
@@ -53,6 +57,36 @@ def lambda_return(reward: Tensor, value: Tensor, discount: float | Tensor, lambd
         last = reward[i] + gamma[i] * ((1.0 - lambda_) * value[i] + lambda_ * last)
         out.append(last)
     return torch.stack(out[::-1])
+
+
+class ReturnNormalizer(nn.Module):
+    """DreamerV3's return scale: max(limit, EMA of the low-high percentile range of returns).
+
+    The EMAs are buffers (saved with the module); before the first update the scale is
+    ``limit``, so returns smaller than that are never amplified."""
+
+    def __init__(self, decay: float = 0.99, low: float = 0.05, high: float = 0.95,
+                 limit: float = 1.0) -> None:
+        super().__init__()
+        if not 0.0 <= decay < 1.0 or not 0.0 <= low < high <= 1.0 or limit <= 0:
+            raise ValueError(f"ReturnNormalizer needs 0 <= decay < 1, 0 <= low < high <= 1, "
+                             f"limit > 0; got {decay}, {low}, {high}, {limit}")
+        self.decay, self.low_q, self.high_q, self.limit = decay, low, high, limit
+        self.register_buffer("low", torch.zeros(()))
+        self.register_buffer("high", torch.zeros(()))
+
+    @torch.no_grad()
+    def update(self, returns: Tensor) -> Tensor:
+        """Fold a batch of returns into the EMAs; returns the new scale (a 0-dim tensor)."""
+        flat = returns.detach().float().flatten()
+        q = torch.quantile(flat, torch.tensor([self.low_q, self.high_q], device=flat.device))
+        self.low.mul_(self.decay).add_((1.0 - self.decay) * q[0])
+        self.high.mul_(self.decay).add_((1.0 - self.decay) * q[1])
+        return self.scale()
+
+    def scale(self) -> Tensor:
+        """max(limit, high - low)."""
+        return torch.clamp(self.high - self.low, min=self.limit)
 
 
 class Actor(nn.Module):
@@ -95,6 +129,8 @@ class ActorCritic(nn.Module):
                            config.actor_init_std, config.actor_min_std)
         self.critic = MLP(feature_dim, 1, config.critic_units, config.critic_layers)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        self.return_norm = ReturnNormalizer(config.return_norm_decay, config.return_norm_low,
+                                            config.return_norm_high, config.return_norm_limit)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr,
                                           eps=config.adam_eps)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr,
@@ -126,7 +162,8 @@ class ActorCritic(nn.Module):
         reward = world_model.reward(feats[:-1]).squeeze(-1).float()  # r_tau, tau = t .. t+H
         next_value = self.target_critic(feats[1:]).squeeze(-1).float()  # v(s_{tau+1})
         returns = lambda_return(reward, next_value, cfg.discount, cfg.lambda_)  # Eq. 10
-        actor_loss = (-returns - cfg.entropy * entropy).sum(0).mean()  # Eq. 12
+        scale = self.return_norm.update(returns) if cfg.return_norm else torch.ones(())
+        actor_loss = (-returns / scale - cfg.entropy * entropy).sum(0).mean()  # Eq. 12
         value = self.critic(feats[:-1].detach()).squeeze(-1).float()
         critic_loss = (0.5 * (value - returns.detach()) ** 2).sum(0).mean()  # Eq. 11
         metrics = {
@@ -136,6 +173,7 @@ class ActorCritic(nn.Module):
             "behavior/imag_reward": float(reward.detach().mean()),
             "behavior/entropy": float(entropy.detach().mean()),
             "behavior/value": float(value.detach().mean()),
+            "behavior/return_scale": float(scale),
         }
         return actor_loss, critic_loss, metrics
 

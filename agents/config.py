@@ -25,6 +25,7 @@ from typing import Any
 
 BENCHMARKS = ("metaworld", "dmcr")
 PRESETS = ("paper", "small", "tiny")
+Z_GRADS = ("detached", "stack")
 
 
 @dataclass
@@ -73,6 +74,11 @@ class FinetuneConfig:
     dae_lr: float = 1e-4  # Eq. 7: L_MAE^ft on the DAE
     dynamics_lr: float = 3e-5  # Eq. 8: L_dyn^ft on the latent dynamics model (+ its enc/dec)
     # a re-initialised latent dynamics model (variant no-dyn) learns at model_lr instead.
+    # "detached": z_t enters the ASDM detached (the stack moves by Eq. 7, 8 only); "stack":
+    # L_action's gradient also trains the stack through z_t (as APV / IPV train their
+    # pre-trained encoder and action-free RSSM), at the stack's own rates above.
+    z_grad: str = "detached"
+    agg_window: int = 25  # a^agg reads its episode's block of this many steps (pre-training T)
 
     # --- Action-Specific Dynamics Model (Eq. 9) --------------------------------------------
     deter: int = 1024
@@ -88,6 +94,13 @@ class FinetuneConfig:
     adapter_heads: int = 4
     context_drop: float = 0.75  # fraction of context key/value tokens dropped in training
     context_heads: int = 4
+
+    # --- return normalisation (DreamerV3; agents/behavior.py) -----------------------------
+    return_norm: bool = True  # divide the actor's returns by max(1, EMA 5-95 percentile range)
+    return_norm_decay: float = 0.99
+    return_norm_low: float = 0.05
+    return_norm_high: float = 0.95
+    return_norm_limit: float = 1.0
 
     # --- actor distribution -------------------------------------------------------------------
     actor_init_std: float = 1.0
@@ -107,6 +120,11 @@ class FinetuneConfig:
     eval_episode_steps: int | None = None  # override the evaluation episode length
     amp: bool = True  # bf16 autocast on CUDA (never on CPU)
 
+    # --- update cost (docs/speed.md) ------------------------------------------------------------
+    # Fraction of each sequence's frames whose image term (Eq. 8 and 9) is decoded; the rest
+    # of the losses use every frame. 1.0 is the paper's loss; below 1 an unbiased estimate.
+    decode_fraction: float = 1.0
+
     def __post_init__(self) -> None:
         if self.benchmark not in BENCHMARKS:
             raise ValueError(f"benchmark must be one of {BENCHMARKS}, got {self.benchmark!r}")
@@ -121,9 +139,18 @@ class FinetuneConfig:
         for name in ("prefill", "warmup_updates"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("episode_steps", "eval_episode_steps"):  # None: the env's own length
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1 (or none), got {getattr(self, name)}")
         if not 0.0 <= self.discount <= 1.0 or not 0.0 <= self.lambda_ <= 1.0:
             raise ValueError(f"discount and lambda_ must be in [0, 1], got {self.discount}, "
                              f"{self.lambda_}")
+        if self.z_grad not in Z_GRADS:
+            raise ValueError(f"z_grad must be one of {Z_GRADS}, got {self.z_grad!r}")
+        if self.agg_window < 1:
+            raise ValueError(f"agg_window must be >= 1, got {self.agg_window}")
+        if not 0.0 < self.decode_fraction <= 1.0:
+            raise ValueError(f"decode_fraction must be in (0, 1], got {self.decode_fraction}")
         if not 0.0 <= self.context_drop < 1.0:
             raise ValueError(f"context_drop must be in [0, 1), got {self.context_drop}")
         if self.adapter_dim % self.adapter_heads or self.adapter_group_dim % self.adapter_heads:

@@ -15,6 +15,7 @@ maps of image/8 and image/4).
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from drp_models.config import ImageConfig
@@ -48,7 +49,7 @@ class ContextEncoder(nn.Module):
                 f"ContextEncoder expects [B, {s}, {s}, {self.channels}], got {tuple(pixels.shape)}"
             )
         x = preprocess(pixels) if pixels.dtype == torch.uint8 else pixels.float()
-        x = x.permute(0, 3, 1, 2).contiguous()
+        x = x.permute(0, 3, 1, 2).contiguous(memory_format=torch.channels_last)
         maps = []
         for stage in self.stages:
             x = stage(x)
@@ -57,26 +58,48 @@ class ContextEncoder(nn.Module):
 
 
 class CrossAttention(nn.Module):
-    """Decoder map (query) attends to the context map (key/value); residual; drops kv tokens."""
+    """Decoder map (query) attends to the context map (key/value); residual; drops kv tokens.
+
+    The context is one map per sequence while the queries are the maps of its T frames, so the
+    key/value side (LayerNorm and projection, both per token) is computed once per sequence and
+    gathered for each frame: the same function as projecting a per-frame copy, T times cheaper.
+    """
 
     def __init__(self, channels: int, heads: int, drop: float) -> None:
         super().__init__()
         self.drop = drop
+        self.heads = heads
         self.norm_q = nn.LayerNorm(channels)
         self.norm_kv = nn.LayerNorm(channels)
         self.attn = nn.MultiheadAttention(channels, heads, batch_first=True)
 
-    def forward(self, x: Tensor, context: Tensor) -> Tensor:
-        """``x`` [N, C, H, W] decoder map; ``context`` [N, C, H', W'] -> [N, C, H, W]."""
+    def forward(self, x: Tensor, context: Tensor, frames: int = 1) -> Tensor:
+        """``x`` [B * frames, C, H, W] decoder maps (the frames of sequence b are rows
+        b * frames .. b * frames + frames - 1); ``context`` [B, C, H', W'] one map per sequence
+        -> [B * frames, C, H, W]."""
         n, c, h, w = x.shape
-        q = self.norm_q(x.flatten(2).transpose(1, 2))
-        kv = self.norm_kv(context.flatten(2).transpose(1, 2))
+        b = context.shape[0]
+        if n != b * frames:
+            raise ValueError(f"CrossAttention: {n} query maps for {b} contexts x {frames} frames")
+        heads, dh = self.heads, c // self.heads
+        wq, wk, wv = self.attn.in_proj_weight.chunk(3)
+        bq, bk, bv = self.attn.in_proj_bias.chunk(3)
+        q = F.linear(self.norm_q(x.flatten(2).transpose(1, 2)), wq, bq)  # [n, HW, C]
+        kv_in = self.norm_kv(context.flatten(2).transpose(1, 2))  # [B, L, C]
+        k, v = F.linear(kv_in, wk, bk), F.linear(kv_in, wv, bv)
+        tokens = k.shape[1]
+        rows = torch.arange(b, device=x.device).repeat_interleave(frames)  # sequence of each row
         if self.training and self.drop > 0:
-            tokens = kv.shape[1]
             keep = max(1, int(round(tokens * (1.0 - self.drop))))
-            idx = torch.rand(n, tokens, device=kv.device).argsort(dim=1)[:, :keep]
-            kv = torch.gather(kv, 1, idx.unsqueeze(-1).expand(-1, -1, c))
-        out = self.attn(q, kv, kv, need_weights=False)[0]
+            idx = torch.rand(n, tokens, device=x.device).argsort(dim=1)[:, :keep]
+            k, v = k[rows[:, None], idx], v[rows[:, None], idx]  # [n, keep, C]
+        else:
+            k, v = k[rows], v[rows]
+        q = q.reshape(n, -1, heads, dh).transpose(1, 2)
+        k = k.reshape(n, -1, heads, dh).transpose(1, 2)
+        v = v.reshape(n, -1, heads, dh).transpose(1, 2)
+        out = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(n, h * w, c)
+        out = self.attn.out_proj(out)
         return x + out.transpose(1, 2).reshape(n, c, h, w)
 
 
@@ -123,15 +146,15 @@ class ContextDecoder(nn.Module):
         if squeeze:
             feat = feat.unsqueeze(1)
         b, t = feat.shape[:2]
-        # context maps at the 8 x 8 (index 2) and 16 x 16 (index 1) stages, repeated over time
+        # context maps at the 8 x 8 (index 2) and 16 x 16 (index 1) stages, one per sequence
         ctx = [context_maps[2], context_maps[1]]
-        ctx = [m.unsqueeze(1).expand(-1, t, -1, -1, -1).reshape(b * t, *m.shape[1:]) for m in ctx]
         x = self.linear(feat.reshape(b * t, -1)).reshape(b * t, 8 * self.depth, self.base,
                                                          self.base)
+        x = x.contiguous(memory_format=torch.channels_last)  # faster (transposed) convs on CPU
         for i, up in enumerate(self.ups):
             x = up(x)
             if i < 2:
-                x = self.cross[i](x, ctx[i])
+                x = self.cross[i](x, ctx[i], frames=t)
         x = self.out(x).permute(0, 2, 3, 1)
         x = x.reshape(b, t, self.image_size, self.image_size, self.channels)
         return x[:, 0] if squeeze else x

@@ -25,7 +25,9 @@ next-step autoreset is stored (is_first) but not counted. The async workers are 
 "spawn" (MuJoCo's EGL contexts hang in a forked child), so a script that trains with
 ``num_envs > 1`` needs the usual ``if __name__ == "__main__":`` guard.
 
-The filter state of line 7 is started when the prefill ends (the prefill needs no model).
+The filter of line 7 starts when the prefill ends (the prefill needs no model); each env keeps
+taking random actions until its next episode starts, and from that step on acts with the actor,
+so that the filter never starts in the middle of an episode.
 """
 
 from __future__ import annotations
@@ -174,7 +176,8 @@ class Finetuner:
         self.behavior = ActorCritic(self.world_model.rssm.feature_dim, self.action_dim,
                                     config).to(self.device)
         self.replay = ReplayBuffer(config.replay_capacity, space, self.action_dim,
-                                   seq_len=config.seq_len, seed=self.seed, num_envs=self.num_envs)
+                                   seq_len=config.seq_len, seed=self.seed, num_envs=self.num_envs,
+                                   context=self.world_model.context)
         self.env_steps = 0
         self.updates = 0
         self.episodes = 0
@@ -328,18 +331,19 @@ class Finetuner:
         bar = tqdm(total=steps, initial=min(self.env_steps, steps), disable=not progress,
                    desc=f"finetune {self.env_id} [{self.variant.name}]", unit="step")
         while self.env_steps < steps and stop_requested() is None:
-            prefill = self.env_steps < cfg.prefill
-            if prefill:  # random exploration (Table 5)
-                action = self._action_rng.uniform(self.action_space.low, self.action_space.high,
-                                                  (self.num_envs, self.action_dim))
-                action = action.astype(np.float32)
-            else:
-                # lines 7-8: posterior z_t, s_t and a_t ~ pi(a_t | s_t)
+            # random exploration (Table 5) during the prefill, and after it in each env until its
+            # next episode starts: the filter (line 7) starts at an episode start, never mid-way
+            action = self._action_rng.uniform(self.action_space.low, self.action_space.high,
+                                              (self.num_envs, self.action_dim))
+            action = action.astype(np.float32)
+            if self.env_steps >= cfg.prefill:
                 if self._filter is None:
                     self._filter = self.world_model.initial_filter(self.num_envs)
-                    self._first = np.ones(self.num_envs, bool)
-                action = self._act(obs, self._filter, torch.as_tensor(self._prev_action),
+                self._on_policy |= self._first
+                # lines 7-8: posterior z_t, s_t and a_t ~ pi(a_t | s_t)
+                policy = self._act(obs, self._filter, torch.as_tensor(self._prev_action),
                                    torch.as_tensor(self._first), sample=True)
+                action = np.where(self._on_policy[:, None], policy, action).astype(np.float32)
             before = self.env_steps
             obs, n = self._env_step(venv, action)  # line 9 (adds every env's step to the replay)
             bar.update(n)
@@ -375,7 +379,7 @@ class Finetuner:
     def update(self) -> dict[str, float]:
         """One update of Algorithm 2 (lines 10-23) on a replay batch."""
         batch = self.replay.sample(self.config.batch_size)
-        metrics, start = self.world_model.train_step(batch)  # Eq. 7, 8, 9
+        metrics, start = self.world_model.train_step(batch, self.replay.context)  # Eq. 7, 8, 9
         metrics.update(self.behavior.train_step(self.world_model, start))  # Eq. 10-12
         self.updates += 1
         return metrics
@@ -401,6 +405,7 @@ class Finetuner:
             self._ep_success = np.zeros(self.num_envs, bool)
             self._prev_action = np.zeros((self.num_envs, self.action_dim), np.float32)
             self._first = np.ones(self.num_envs, bool)
+            self._on_policy = np.zeros(self.num_envs, bool)  # env acts with the actor
             self._filter = None
             zeros = np.zeros(self.action_dim, np.float32)
             for i in range(self.num_envs):

@@ -7,8 +7,9 @@ model resets its state there. The first step of a sampled sequence may lie insid
 callers start every sequence from the initial state anyway.
 
 Step ``t`` of an environment stores ``o_t``, the action ``a_{t-1}`` that led to it (zeros at a
-reset), the reward received on arriving at ``o_t`` (0 at a reset), ``is_first`` and
-``is_terminal``.
+reset), the reward received on arriving at ``o_t`` (0 at a reset), ``is_first``,
+``is_terminal`` and ``episode_step`` (the step's index in its episode, 0 at a reset; counted by
+the buffer from ``is_first``).
 
 Memory (K=16, P=16, 64 x 64, 4-dim actions: 20,646 bytes a step, ``bytes_per_transition``):
 
@@ -25,6 +26,7 @@ other Box keys      their dtype (floats: float32)  same
 ``reward``          float32                        float32 [B, T]
 ``is_first``        bool                           bool [B, T]
 ``is_terminal``     bool                           bool [B, T]
+``episode_step``    int32                          int32 [B, T]
 ==================  =============================  =========================================
 
 Flow is quantised per patch: ``scale_k = max|u_k| / 127`` and ``q = round(u / scale_k)``, so the
@@ -194,10 +196,10 @@ class ReplayBuffer:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         if seq_len < 1:
             raise ValueError(f"seq_len must be >= 1, got {seq_len}")
-        if capacity // num_envs < seq_len:
+        if capacity // num_envs < seq_len + int(context):
             raise ValueError(
-                f"capacity {capacity} must hold at least seq_len={seq_len} steps for each of "
-                f"{num_envs} envs"
+                f"capacity {capacity} must hold at least context + seq_len = "
+                f"{int(context) + seq_len} steps for each of {num_envs} envs"
             )
         if action_dim < 1:
             raise ValueError(f"action_dim must be >= 1, got {action_dim}")

@@ -28,7 +28,6 @@ Choices (documented deviations / details the paper leaves open):
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,11 +35,13 @@ import torch
 from torch import Tensor, nn
 
 from agents.adapter import Adapter, MLPProjection
+from agents.aggregation import BlockWindows, episode_blocks, sequence_blocks, steps_since_first
 from agents.config import FinetuneConfig
 from agents.context import ContextDecoder, ContextEncoder
 from agents.variants import ATOMIC_KEYS, Variant
 from drp_models.config import ImageConfig, RSSMConfig
 from drp_models.device import autocast
+from drp_models.latent_dynamics import sample_frames, select_frames
 from drp_models.networks import MLP, ConvEncoder, image_nll
 from drp_models.rssm import RSSM, RSSMState
 
@@ -49,13 +50,14 @@ from drp_models.rssm import RSSM, RSSMState
 class FilterState:
     """Recurrent state of the collection filter (Algorithm 2 line 7), per environment.
 
-    z: pre-trained latent state (None for ``scratch``); s: ASDM state; windows: per env, the recent
-    atomic tokens of the current episode (the DAE reads them to give a^agg, causally).
+    z: pre-trained latent state (None for ``scratch``); s: ASDM state; windows: per env, the
+    atomic tokens of the current block of the episode (agents/aggregation.py), which the DAE
+    reads to give a^agg.
     """
 
     z: RSSMState | None
     s: RSSMState
-    windows: list[deque] | None
+    windows: BlockWindows | None
 
 
 def _identity_bridge(dim: int) -> nn.Module:
@@ -102,6 +104,9 @@ class WorldModel(nn.Module):
         self.image_cfg = ImageConfig(image_size=image_cfg.image_size, channels=image_cfg.channels,
                                      cnn_depth=config.cnn_depth)
 
+        if variant.uses_dae and config.agg_window > self.pretrained.config.dae.max_steps:
+            raise ValueError(f"agg_window ({config.agg_window}) exceeds the DAE's temporal "
+                             f"embedding ({self.pretrained.config.dae.max_steps} steps)")
         if self.pretrained is not None:
             if variant.reinit_dynamics:  # "w/o dyn.": same architecture, fresh weights
                 self.pretrained.dynamics = type(self.pretrained.dynamics)(self.pretrained.config)
@@ -168,22 +173,54 @@ class WorldModel(nn.Module):
         return opts
 
     # --------------------------------------------------------------------------- the stack
-    def aggregate(self, batch: dict[str, Tensor]) -> Tensor | None:
-        """a^agg [B, T, d] from the pre-trained DAE (None for variants without it)."""
+    @property
+    def context(self) -> int:
+        """Steps before each training sequence that a^agg of its first steps reads
+        (agents/aggregation.py): ``agg_window - 1`` with a DAE, else 0."""
+        return self.config.agg_window - 1 if self.variant.uses_dae else 0
+
+    def aggregate(self, batch: dict[str, Tensor], context: int = 0) -> Tensor | None:
+        """a^agg [B, T, d] from the pre-trained DAE (None for variants without it).
+
+        ``batch`` holds ``context`` steps before the T steps whose a^agg is returned; each step
+        reads its episode's block (agents/aggregation.py). Without ``episode_step`` in the batch
+        its first row counts as an episode start."""
         if self.pretrained is None or not self.variant.uses_dae:
             return None
-        return self.pretrained.mae.aggregate(batch)
+        is_first = batch["is_first"]
+        step = batch.get("episode_step")
+        if step is None:
+            step = steps_since_first(is_first)
+        positions, segments = episode_blocks(step, is_first, self.config.agg_window)
+        start = 0
+        if context:  # drop the context rows that no block of the T steps reaches
+            start = context - int(positions[:, context].max())
+        clip = {k: batch[k][:, start:] for k in ATOMIC_KEYS}
+        a_agg = self.pretrained.mae.aggregate(clip, positions[:, start:], segments[:, start:])
+        return a_agg[:, context - start:]
 
-    def embed(self, pixels: Tensor, z_feat: Tensor | None) -> Tensor:
+    def mae_loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        """L_MAE^ft (Eq. 7) on the training sequences, cut into pre-training-like clips."""
+        is_first = batch["is_first"]
+        step = batch.get("episode_step")
+        if step is None:
+            step = steps_since_first(is_first)
+        positions, segments = sequence_blocks(step, is_first, self.config.agg_window)
+        return self.pretrained.mae.loss(batch, self.generator, positions, segments)
+
+    def embed(self, pixels: Tensor, z_feat: Tensor | None, image_embed: Tensor | None = None
+              ) -> Tensor:
         """The ASDM's observation input: Adapter(z_t) [+ image embedding], or the own encoder's
-        embedding (``scratch``). ``z_feat`` enters detached."""
+        embedding (``scratch``). ``image_embed`` is the pre-trained encoder's output for
+        ``pixels`` when the caller has it (computed here otherwise). Gradients reach ``z_feat``
+        and ``image_embed`` as the caller leaves them (``z_grad``, see :meth:`train_step`)."""
         if self.pretrained is None:
             return self.encoder(pixels)
-        x = self.bridge(z_feat.detach())
+        x = self.bridge(z_feat)
         if self.config.use_image_embed:
-            with torch.no_grad():
-                image = self.pretrained.dynamics.encoder(pixels)
-            x = torch.cat([x, image.to(x.dtype)], -1)
+            if image_embed is None:
+                image_embed = self.pretrained.dynamics.encoder(pixels)
+            x = torch.cat([x, image_embed.to(x.dtype)], -1)
         return x
 
     def to_torch(self, batch: dict[str, Any]) -> dict[str, Tensor]:
@@ -194,57 +231,84 @@ class WorldModel(nn.Module):
             out[key] = t.to(self.device, non_blocking=True)
         return out
 
-    def train_step(self, batch: dict[str, Any]) -> tuple[dict[str, float], RSSMState]:
-        """One update of Eq. 7, 8 and 9 on a replay batch [B, T, ...].
+    def losses(self, batch: dict[str, Any], context: int = 0
+               ) -> tuple[dict[str, Tensor], dict[str, float], RSSMState]:
+        """The world-model losses of one replay batch [B, context + T, ...], not yet summed.
 
-        Returns the metrics and the ASDM posterior (detached, [B, T]): the start states of
-        imagination."""
-        batch = self.to_torch(batch)
+        Returns ({"mae": L_MAE^ft (Eq. 7), "dyn": L_dyn^ft (Eq. 8), "action": L_action (Eq. 9)}
+        -- the terms the variant has --, metrics, ASDM posterior [B, T]). The first ``context``
+        steps only feed a^agg of the T steps (the replay's ``context``); every loss is over the
+        T steps. With ``z_grad="stack"`` L_action's gradient also flows into z_t (and the image
+        embedding), i.e. into the pre-trained latent dynamics model, its encoder and, through
+        a^agg, the DAE; with ``"detached"`` the pre-trained stack moves by Eq. 7 and 8 only."""
+        full = self.to_torch(batch)
+        batch = {k: v[:, context:] for k, v in full.items()} if context else full
         cfg = self.config
         pixels, is_first = batch["pixels"], batch["is_first"]
         metrics: dict[str, float] = {}
-        losses: list[Tensor] = []
+        losses: dict[str, Tensor] = {}
+        b, t = pixels.shape[:2]
+        decode = sample_frames(b, t, cfg.decode_fraction, self.generator, self.device)
         with autocast(self.device) if cfg.amp else _null():
-            z_feat = None
+            z_feat = image_embed = None
             if self.pretrained is not None:
                 if self.variant.uses_dae:
-                    loss_mae, m = self.pretrained.mae.loss(batch, self.generator)  # Eq. 7
-                    losses.append(loss_mae)
+                    losses["mae"], m = self.mae_loss(batch)  # Eq. 7
                     metrics.update({f"dae/{k}": v for k, v in m.items()})
-                    metrics["dae/loss_mae_ft"] = float(loss_mae.detach())
-                a_agg = self.aggregate(batch)
+                    metrics["dae/loss_mae_ft"] = float(losses["mae"].detach())
+                a_agg = self.aggregate(full, context)
                 dynamics = self.pretrained.dynamics
-                loss_dyn, m, z_post = dynamics.loss(pixels, a_agg, is_first)  # Eq. 8
-                losses.append(loss_dyn)
+                image_embed = dynamics.encoder(pixels)
+                losses["dyn"], m, z_post = dynamics.loss(pixels, a_agg, is_first,
+                                                         embed=image_embed, decode=decode)  # Eq. 8
                 metrics.update({f"dyn/{k}": v for k, v in m.items()})
-                metrics["dyn/loss_dyn_ft"] = float(loss_dyn.detach())
-                z_feat = self.pretrained.dynamics.rssm.feature(z_post).detach()
-            loss_action, m, post = self.action_loss(batch, z_feat)  # Eq. 9
-            losses.append(loss_action)
+                metrics["dyn/loss_dyn_ft"] = float(losses["dyn"].detach())
+                z_feat = self.pretrained.dynamics.rssm.feature(z_post)
+                if cfg.z_grad == "detached":
+                    z_feat, image_embed = z_feat.detach(), image_embed.detach()
+            losses["action"], m, post = self.action_loss(batch, z_feat, image_embed,
+                                                         decode)  # Eq. 9
             metrics.update(m)
-        total = sum(losses)
+        return losses, metrics, post
+
+    def train_step(self, batch: dict[str, Any], context: int = 0
+                   ) -> tuple[dict[str, float], RSSMState]:
+        """One update of Eq. 7, 8 and 9 (:meth:`losses`): one backward pass of their sum, then
+        each part's optimizer steps at its own rate.
+
+        Returns the metrics and the ASDM posterior (detached, [B, T]): the start states of
+        imagination."""
+        losses, metrics, post = self.losses(batch, context)
+        total = sum(losses.values())
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
         total.backward()
         for name, opt in self.optimizers.items():
             params = [p for g in opt.param_groups for p in g["params"]]
-            norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            norm = torch.nn.utils.clip_grad_norm_(params, self.config.grad_clip)
             metrics[f"grad_norm/{name}"] = float(norm)
             opt.step()
         metrics["wm/loss_total"] = float(total.detach())
         return metrics, post.detach()
 
-    def action_loss(self, batch: dict[str, Tensor], z_feat: Tensor | None
+    def action_loss(self, batch: dict[str, Tensor], z_feat: Tensor | None,
+                    image_embed: Tensor | None = None, decode: Tensor | None = None
                     ) -> tuple[Tensor, dict[str, float], RSSMState]:
-        """L_action of Eq. 9: -ln p(o|s,c) - beta_r ln p(r|s) + beta_s KL[q(s|.) || p(s|.)]."""
+        """L_action of Eq. 9: -ln p(o|s,c) - beta_r ln p(r|s) + beta_s KL[q(s|.) || p(s|.)].
+
+        ``decode`` [B, k]: the time steps whose image term is computed (all when None)."""
         cfg = self.config
         pixels, action, is_first = batch["pixels"], batch["action"], batch["is_first"]
-        post, prior = self.rssm.observe(self.embed(pixels, z_feat), action, is_first)
+        post, prior = self.rssm.observe(self.embed(pixels, z_feat, image_embed), action,
+                                        is_first)
         feat = self.rssm.feature(post)
         b, t = pixels.shape[:2]
         pick = torch.randint(0, t, (b,), device=pixels.device)  # one random frame per sequence
         context = self.context_encoder(pixels[torch.arange(b, device=pixels.device), pick])
-        loss_image = image_nll(self.decoder(feat, context), pixels)
+        feat_img, target_img = feat, pixels
+        if decode is not None:
+            feat_img, target_img = select_frames(feat, decode), select_frames(pixels, decode)
+        loss_image = image_nll(self.decoder(feat_img, context), target_img)
         target = batch["reward"].float()
         metrics: dict[str, float] = {}
         if self.intrinsic is not None and z_feat is not None:
@@ -269,15 +333,18 @@ class WorldModel(nn.Module):
             z = self.pretrained.dynamics.rssm.initial(num_envs)
         windows = None
         if self.variant.uses_dae:
-            windows = [deque(maxlen=self.agg_window) for _ in range(num_envs)]
+            windows = BlockWindows(num_envs, self.config.agg_window)
         return FilterState(z=z, s=self.rssm.initial(num_envs), windows=windows)
 
-    @property
-    def agg_window(self) -> int:
-        """Frames of atomic tokens the DAE reads online: the training sequence length (capped at
-        the DAE's temporal embedding length)."""
-        limit = self.pretrained.config.dae.max_steps if self.pretrained is not None else 1
-        return max(1, min(self.config.seq_len, limit))
+    def online_aggregate(self, windows: BlockWindows, obs: dict[str, Tensor], is_first: Tensor
+                         ) -> Tensor:
+        """a^agg [N, d] of the newest step of N envs on the acting side: each env's tokens join
+        its block window (agents/aggregation.py) and the DAE reads the window."""
+        rows = []
+        for i in range(obs["atomic_mask"].shape[0]):
+            clip = windows.push(i, {k: obs[k][i] for k in ATOMIC_KEYS}, bool(is_first[i]))
+            rows.append(self.pretrained.mae.aggregate(clip)[:, -1])
+        return torch.cat(rows, 0)
 
     @torch.no_grad()
     def filter_step(self, state: FilterState, obs: dict[str, Any], prev_action: Tensor,
@@ -286,25 +353,13 @@ class WorldModel(nn.Module):
         (Algorithm 2 line 7) for a batch of environments: ``obs`` values [N, ...]."""
         obs = {k: torch.as_tensor(v).to(self.device) for k, v in obs.items()}
         pixels = obs["pixels"]
-        n = pixels.shape[0]
         is_first = is_first.to(self.device).bool()
         z_feat = None
         z = state.z
         if self.pretrained is not None:
             a_agg = None
             if state.windows is not None:
-                rows = []
-                for i in range(n):
-                    if bool(is_first[i]):
-                        state.windows[i].clear()
-                    state.windows[i].append({k: obs[k][i] for k in ATOMIC_KEYS})
-                    clip = {k: torch.stack([f[k] for f in state.windows[i]])[None]
-                            for k in ATOMIC_KEYS}
-                    clip["is_first"] = torch.zeros(clip["atomic_mask"].shape[:2], dtype=torch.bool,
-                                                   device=self.device)
-                    clip["is_first"][:, 0] = True
-                    rows.append(self.pretrained.mae.aggregate(clip)[:, -1])
-                a_agg = torch.cat(rows, 0)
+                a_agg = self.online_aggregate(state.windows, obs, is_first)
             embed = self.pretrained.dynamics.encoder(pixels)
             z, _ = self.pretrained.dynamics.rssm.obs_step(z, a_agg, embed, is_first)
             z_feat = self.pretrained.dynamics.rssm.feature(z)

@@ -1,28 +1,34 @@
-"""Fine-tuning update throughput: world-model + actor-critic updates per second.
+"""Fine-tuning update throughput and memory: seconds per update (Algorithm 2, lines 10-23).
 
-One update is lines 10-23 of Algorithm 2 (``Finetuner.update``): L_MAE^ft on the DAE, L_dyn^ft on
-the latent dynamics model, L_action on the ASDM, then imagination (H=15), critic and actor. The
-replay is filled with real random-action steps of the environment first; the pre-trained model is
-randomly initialised at the preset's size (speed does not depend on the weights) unless
-``--pretrained`` is given.
+One update is ``Finetuner.update``: L_MAE^ft on the DAE, L_dyn^ft on the latent dynamics model,
+L_action on the ASDM, then imagination (H=15), critic and actor. The replay is filled with real
+random-action steps of the environment first; the pre-trained model is randomly initialised at
+the preset's size (speed does not depend on the weights). Each measurement runs in a fresh
+process, so its peak memory (resident set on CPU, allocated memory on CUDA) is its own.
 
 Settings (``--settings``, comma separated):
 
     small            small preset, its batch (16 x 32) on DRP/Reach-v0
+    small-dmcr       small preset on DRP/WalkerRun-v0 (the ASDM also reads the image embedding)
     paper-dmcr       paper preset, DMCR batch 16 x 50 on DRP/WalkerRun-v0
     paper-metaworld  paper preset, Meta-World batch 50 x 50 on DRP/Reach-v0
 
+``--baseline-ref REF`` checks REF out into a temporary worktree and times it and this tree in
+turns (``--rounds`` rounds), printing every round and the median speed-up: the only fair
+comparison on a machine whose speed drifts. ``--set key=value`` overrides FinetuneConfig fields
+of this tree only (to measure one lever against the defaults).
+
 Run::
 
-    python benchmarks/update_throughput.py                       # every setting, auto device
-    python benchmarks/update_throughput.py --device cpu --settings small --updates 10
-
-A setting that runs out of memory is reported as OOM and the others still run.
+    python benchmarks/update_throughput.py --settings small --device cpu
+    python benchmarks/update_throughput.py --settings small --device cpu --baseline-ref 18b905d
+    python benchmarks/update_throughput.py --settings small --set decode_fraction=1.0
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import sys
@@ -31,13 +37,14 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+from side_by_side import ROOT, alternate, checkout, peak_rss_mib, run_worker  # noqa: E402
 
 SETTINGS: dict[str, dict] = {
     "small": {"env": "DRP/Reach-v0", "preset": "small", "overrides": {}},
+    "small-dmcr": {"env": "DRP/WalkerRun-v0", "preset": "small", "overrides": {}},
     "paper-dmcr": {"env": "DRP/WalkerRun-v0", "preset": "paper",
                    "overrides": {"batch_size": 16, "seq_len": 50}},
     "paper-metaworld": {"env": "DRP/Reach-v0", "preset": "paper",
@@ -45,17 +52,11 @@ SETTINGS: dict[str, dict] = {
 }
 
 
-def _random_pretrained(preset: str, folder: Path) -> Path:
-    from drp_models.config import get_preset
-    from drp_models.model import DRPModel
-    from drp_models.pretrained import save_pretrained
-
-    torch.manual_seed(0)
-    return save_pretrained(DRPModel(get_preset(preset)), folder / f"random-{preset}")
-
-
+# ------------------------------------------------------------------------------ worker side
 def _fill_replay(ft, steps: int, seed: int) -> None:
-    """Add ``steps`` real random-action steps of the training env to ``ft.replay``."""
+    """Add ``steps`` real random-action steps of the env to ``ft.replay``."""
+    import numpy as np
+
     env = ft.eval_env
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
@@ -70,91 +71,135 @@ def _fill_replay(ft, steps: int, seed: int) -> None:
             ft.replay.add(obs, zeros, 0.0, True, False)
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
+def worker(args: argparse.Namespace) -> dict:
+    """Time ``args.updates`` updates of one setting with the code of ``args.worker_tree``."""
+    sys.path.insert(0, str(Path(args.worker_tree).resolve()))
+    import torch
 
-
-def bench(name: str, device: str | None, updates: int, pretrained: str | None,
-          variant: str, tmp: Path) -> dict:
-    """Time ``updates`` updates of one setting; returns its figures."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
     from agents.finetuner import Finetuner
+    from drp_models.config import get_preset
+    from drp_models.model import DRPModel
+    from drp_models.pretrained import save_pretrained
 
-    setting = SETTINGS[name]
-    source = pretrained
-    if source is None and variant != "scratch":
-        source = str(_random_pretrained(setting["preset"], tmp))
-    ft = Finetuner.from_env(setting["env"], pretrained=source, variant=variant,
-                            preset=setting["preset"], seed=0, logdir=None, device=device,
-                            **setting["overrides"])
-    cfg = ft.config
-    dev = ft.device
+    setting = SETTINGS[args.setting]
+    overrides = {**setting["overrides"], **dict(p.split("=", 1) for p in args.set or [])}
+    with tempfile.TemporaryDirectory() as tmp:
+        source = None
+        if args.variant != "scratch":
+            torch.manual_seed(0)
+            source = str(save_pretrained(DRPModel(get_preset(setting["preset"])),
+                                         Path(tmp) / "random"))
+        try:
+            ft = Finetuner.from_env(setting["env"], pretrained=source, variant=args.variant,
+                                    preset=setting["preset"], seed=0, logdir=None,
+                                    device=args.device, **overrides)
+        except (ValueError, MemoryError) as err:  # e.g. refused for want of memory
+            return {"refused": str(err)}
+    cfg, dev = ft.config, ft.device
+
+    def sync() -> None:
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+
     try:
         _fill_replay(ft, max(2 * cfg.seq_len, 120), seed=0)
         ft.update()  # warm-up (allocations, cuDNN autotune)
-        _sync(dev)
+        sync()
         if dev.type == "cuda":
             torch.cuda.reset_peak_memory_stats(dev)
         start = time.perf_counter()
-        for _ in range(updates):
+        for _ in range(args.updates):
             ft.update()
-        _sync(dev)
+        sync()
         elapsed = time.perf_counter() - start
-        peak = torch.cuda.max_memory_allocated(dev) / 2**30 if dev.type == "cuda" else None
+    except RuntimeError as err:
+        if "out of memory" not in str(err).lower():
+            raise
+        return {"oom": str(err).splitlines()[0]}
     finally:
         ft.close()
-    return {"setting": name, "device": str(dev), "batch": f"{cfg.batch_size}x{cfg.seq_len}",
-            "updates": updates, "sec_per_update": elapsed / updates,
-            "updates_per_sec": updates / elapsed, "peak_gib": peak}
+    result = {"s_per_update": elapsed / args.updates, "batch": f"{cfg.batch_size}x{cfg.seq_len}",
+              "device": str(dev), "threads": torch.get_num_threads(),
+              "peak_rss_mib": peak_rss_mib()}
+    if dev.type == "cuda":
+        result["peak_cuda_gib"] = torch.cuda.max_memory_allocated(dev) / 2**30
+        result["gpu"] = torch.cuda.get_device_name(dev)
+    return result
 
 
-def _is_oom(err: BaseException) -> bool:
-    return isinstance(err, torch.cuda.OutOfMemoryError) or "out of memory" in str(err).lower()
+# -------------------------------------------------------------------------------- main side
+def _worker_args(args: argparse.Namespace, setting: str, with_set: bool) -> list[str]:
+    out = ["--setting", setting, "--updates", str(args.updates), "--variant", args.variant]
+    if args.device:
+        out += ["--device", args.device]
+    if args.threads:
+        out += ["--threads", str(args.threads)]
+    for pair in (args.set or []) if with_set else []:
+        out += ["--set", pair]
+    return out
+
+
+def _describe(r: dict) -> str:
+    if "refused" in r:
+        return f"refused: {r['refused']}"
+    if "oom" in r:
+        return f"OOM: {r['oom']}"
+    mem = f"peak RSS {r['peak_rss_mib']:.0f} MiB"
+    if "peak_cuda_gib" in r:
+        mem += f", peak CUDA {r['peak_cuda_gib']:.2f} GiB ({r['gpu']})"
+    return (f"{r['device']:5s} batch {r['batch']:6s} {r['s_per_update']:.3f} s/update "
+            f"({1 / r['s_per_update']:.2f} updates/s, {r['threads']} threads), {mem}")
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--settings", default=",".join(SETTINGS),
+    parser.add_argument("--settings", default="small",
                         help=f"comma-separated subset of {list(SETTINGS)}")
     parser.add_argument("--device", default=None, help="cpu, cuda (default: automatic)")
-    parser.add_argument("--updates", type=int, default=None,
-                        help="timed updates per setting (default 10 on CUDA, 3 on CPU)")
+    parser.add_argument("--updates", type=int, default=5, help="timed updates per measurement")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    parser.add_argument("--pretrained", default=None, help="pre-trained folder (default: random)")
     parser.add_argument("--variant", default="drp")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="FinetuneConfig override for this tree (repeatable)")
+    parser.add_argument("--baseline-ref", default=None, help="git ref to time side by side")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds")
+    parser.add_argument("--json", default=None, help="also write the results to this file")
+    parser.add_argument("--worker-tree", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--setting", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.worker_tree:
+        print(json.dumps(worker(args)), flush=True)
+        return 0
     names = [s.strip() for s in args.settings.split(",") if s.strip()]
     unknown = [s for s in names if s not in SETTINGS]
     if unknown:
         parser.error(f"unknown settings {unknown}; choose from {list(SETTINGS)}")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    cuda = (args.device or ("cuda" if torch.cuda.is_available() else "cpu")).startswith("cuda")
-    updates = args.updates or (10 if cuda else 3)
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
-          f"device {args.device or 'auto'}"
-          + (f" ({torch.cuda.get_device_name()})" if cuda and torch.cuda.is_available() else ""))
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
+    script = Path(__file__).resolve()
+    command = "python " + shlex.join([f"benchmarks/{script.name}",
+                                      *(argv if argv is not None else sys.argv[1:])])
+    results: dict[str, dict] = {}
+    if args.baseline_ref:
+        with checkout(args.baseline_ref) as base:
+            for name in names:
+                print(f"{name}: {args.baseline_ref} against this tree, {args.updates} updates a "
+                      f"measurement", flush=True)
+                results[name] = alternate(
+                    args.rounds,
+                    lambda n=name: run_worker(script, base, _worker_args(args, n, False),
+                                              args.threads),
+                    lambda n=name: run_worker(script, ROOT, _worker_args(args, n, True),
+                                              args.threads),
+                    "s_per_update", name)
+    else:
         for name in names:
-            try:
-                row = bench(name, args.device, updates, args.pretrained, args.variant, Path(tmp))
-            except RuntimeError as err:
-                if not _is_oom(err):
-                    raise
-                row = {"setting": name, "device": args.device or "auto", "oom": True}
-                if torch.cuda.is_available():
-                    torch.cuda.empty_cache()
-            rows.append(row)
-            if row.get("oom"):
-                print(f"{name:16s} OOM")
-            else:
-                peak = f", peak {row['peak_gib']:.2f} GiB" if row["peak_gib"] is not None else ""
-                print(f"{name:16s} {row['device']:6s} batch {row['batch']:6s} "
-                      f"{row['updates_per_sec']:8.3f} updates/s ({row['sec_per_update']:.3f} "
-                      f"s/update over {row['updates']}){peak}")
-    print("command: python " + shlex.join([sys.argv[0], *(argv if argv is not None
-                                                            else sys.argv[1:])]))
+            r = run_worker(script, ROOT, _worker_args(args, name, True), args.threads)
+            results[name] = r
+            print(f"{name:16s} {_describe(r)}", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
+    print(f"command: {command}")
     return 0
 
 

@@ -95,8 +95,9 @@ class DualAttentionBlock(nn.Module):
         self.norm_mlp = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
 
-    def forward(self, z: Tensor, key_ok: Tensor) -> Tensor:
-        """z [B, T, N, d]; key_ok bool [B, T, N]: which tokens may be attended."""
+    def forward(self, z: Tensor, key_ok: Tensor, time_ok: Tensor | None = None) -> Tensor:
+        """z [B, T, N, d]; key_ok bool [B, T, N]: which tokens may be attended; time_ok bool
+        [B, T, T] (optional): frame t may read frame s (default: s <= t, one causal clip)."""
         b, t, n, d = z.shape
         x = self.norm_intra(z).reshape(b * t, n, d)
         ok = key_ok.reshape(b * t, 1, 1, n)
@@ -107,16 +108,19 @@ class DualAttentionBlock(nn.Module):
             z = torch.cat([z[:, :, :1] + mat, z[:, :, 1:]], 2)
         if self.use_inter:
             x = self.norm_inter(z).permute(0, 2, 1, 3).reshape(b * n, t, d)
-            causal = torch.ones(t, t, dtype=torch.bool, device=z.device).tril()
+            if time_ok is None:
+                time_ok = torch.ones(t, t, dtype=torch.bool, device=z.device).tril()[None]
+            when = time_ok.expand(b, t, t)[:, None].expand(-1, n, -1, -1).reshape(b * n, 1, t, t)
             keys = key_ok.permute(0, 2, 1).reshape(b * n, 1, 1, t)
             eye = torch.eye(t, dtype=torch.bool, device=z.device)
-            allowed = (causal & keys) | eye  # Eq. 16 causal mask; self always allowed
+            allowed = (when & keys) | eye  # Eq. 16 causal mask; self always allowed
             y = self.inter(x, x, allowed).reshape(b, n, t, d).permute(0, 2, 1, 3)
             z = z + y  # Eq. 18
         return z + self.mlp(self.norm_mlp(z))  # Eq. 19
 
 
-def check_atomic_inputs(cfg: DAEConfig, flow: Tensor, coords: Tensor, mask: Tensor) -> None:
+def check_atomic_inputs(cfg: DAEConfig, flow: Tensor, coords: Tensor, mask: Tensor,
+                        positioned: bool = False) -> None:
     """Validate atomic-action shapes [B, T, K, P, P, 2], [B, T, K, 2], [B, T, K] against cfg."""
     p = cfg.patch_size
     if flow.dim() != 6 or tuple(flow.shape[3:]) != (p, p, 2):
@@ -130,8 +134,30 @@ def check_atomic_inputs(cfg: DAEConfig, flow: Tensor, coords: Tensor, mask: Tens
         raise ValueError(f"atomic_coords must be [{b}, {t}, {k}, 2], got {tuple(coords.shape)}")
     if tuple(mask.shape) != (b, t, k):
         raise ValueError(f"atomic_mask must be [{b}, {t}, {k}], got {tuple(mask.shape)}")
-    if t > cfg.max_steps:
+    if t > cfg.max_steps and not positioned:  # with explicit positions any length works
         raise ValueError(f"clip length T={t} exceeds DAEConfig.max_steps={cfg.max_steps}")
+
+
+def clip_time(cfg: DAEConfig, batch: int, steps: int, positions: Tensor | None,
+              segments: Tensor | None, device: torch.device) -> tuple[Tensor, Tensor]:
+    """(temporal positions long [B, T], time_ok bool [B, T, T]) of a batch of clips.
+
+    By default a clip is one causal sequence with positions 0 .. T-1 (pre-training). With
+    ``segments`` (long [B, T], equal ids for the frames of one segment, e.g. one block of an
+    episode) frame t reads only the frames s <= t of its own segment, and ``positions`` (long
+    [B, T]) gives each frame's index in its segment; both must then be given."""
+    if (positions is None) != (segments is None):
+        raise ValueError("positions and segments must be given together")
+    causal = torch.ones(steps, steps, dtype=torch.bool, device=device).tril()
+    if positions is None:
+        return torch.arange(steps, device=device).expand(batch, steps), causal[None]
+    if tuple(positions.shape) != (batch, steps) or tuple(segments.shape) != (batch, steps):
+        raise ValueError(f"positions and segments must be [{batch}, {steps}], got "
+                         f"{tuple(positions.shape)} and {tuple(segments.shape)}")
+    if int(positions.max()) >= cfg.max_steps or int(positions.min()) < 0:
+        raise ValueError(f"positions must lie in [0, {cfg.max_steps}) (DAEConfig.max_steps)")
+    same = segments[:, :, None] == segments[:, None, :]
+    return positions.long(), same & causal[None]
 
 
 class DualAttentionEncoder(nn.Module):
@@ -156,11 +182,14 @@ class DualAttentionEncoder(nn.Module):
         self.norm = nn.LayerNorm(d)
 
     def forward(self, flow: Tensor, coords: Tensor, mask: Tensor,
-                visible: Tensor | None = None) -> DAEOutput:
+                visible: Tensor | None = None, positions: Tensor | None = None,
+                segments: Tensor | None = None) -> DAEOutput:
         """flow [B, T, K, P, P, 2] (pixels), coords [B, T, K, 2], mask [B, T, K] (1 valid);
-        visible: optional bool [B, T, K], False for tokens hidden by the MAE."""
-        check_atomic_inputs(self.cfg, flow, coords, mask)
+        visible: optional bool [B, T, K], False for tokens hidden by the MAE; positions and
+        segments: optional long [B, T], see :func:`clip_time` (default: one causal clip)."""
+        check_atomic_inputs(self.cfg, flow, coords, mask, positions is not None)
         b, t, k = mask.shape
+        positions, time_ok = clip_time(self.cfg, b, t, positions, segments, flow.device)
         ok = mask > 0.5
         if visible is not None:
             if tuple(visible.shape) != (b, t, k):
@@ -173,12 +202,12 @@ class DualAttentionEncoder(nn.Module):
             tok = tok + self.coord_emb(torch.where(ok[..., None], coords.to(dtype), 0.0))
         mat = self.mat_token.expand(b, t, 1, -1)
         if self.temp_emb is not None:
-            temp = self.temp_emb[:t][None, :, None]
+            temp = self.temp_emb[positions][:, :, None]
             tok, mat = tok + temp, mat + temp
         z = torch.cat([mat, tok], 2)
         key_ok = torch.cat([torch.ones_like(ok[..., :1]), ok], 2)
         for block in self.blocks:
-            z = block(z, key_ok)
+            z = block(z, key_ok, time_ok)
         z = self.norm(z)
         tokens = torch.where(ok[..., None], z[:, :, 1:], 0.0)
         return DAEOutput(mat=z[:, :, 0], tokens=tokens)

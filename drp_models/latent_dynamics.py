@@ -9,12 +9,34 @@ IPV baseline) and takes ``None``. L_dyn is averaged (not summed) over batch and 
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor, nn
 
 from drp_models.config import ModelConfig
 from drp_models.networks import ConvDecoder, ConvEncoder, image_nll
 from drp_models.rssm import RSSM, RSSMState
+
+
+def select_frames(x: Tensor, index: Tensor) -> Tensor:
+    """``x`` [B, T, ...] at the time indices ``index`` long [B, k] of each row -> [B, k, ...]."""
+    rows = torch.arange(x.shape[0], device=x.device)[:, None]
+    return x[rows, index]
+
+
+def sample_frames(batch: int, steps: int, fraction: float, generator: torch.Generator | None,
+                  device: torch.device | str) -> Tensor | None:
+    """Random time indices [B, k] (k = ceil(fraction * T), distinct, sorted) of each of
+    ``batch`` sequences, or None when ``fraction >= 1`` (every frame)."""
+    if fraction >= 1.0:
+        return None
+    if fraction <= 0.0:
+        raise ValueError(f"the decoded fraction of frames must be in (0, 1], got {fraction}")
+    k = max(1, math.ceil(fraction * steps))
+    gen_device = generator.device if generator is not None else torch.device(device)
+    noise = torch.rand(batch, steps, generator=generator, device=gen_device)
+    return noise.argsort(dim=1)[:, :k].sort(dim=1).values.to(device)
 
 
 class LatentDynamicsModel(nn.Module):
@@ -50,9 +72,11 @@ class LatentDynamicsModel(nn.Module):
         a_agg: Tensor | None,
         is_first: Tensor,
         state: RSSMState | None = None,
+        embed: Tensor | None = None,
     ) -> tuple[RSSMState, RSSMState]:
         """Filter a clip: pixels [B, T, H, W, 3], a_agg [B, T, dim] or None, is_first [B, T].
 
+        ``embed``: the encoder's output for ``pixels`` when the caller has it already.
         Returns (posterior, prior) states [B, T, ...].
         """
         self._check(pixels, a_agg, is_first)
@@ -60,16 +84,29 @@ class LatentDynamicsModel(nn.Module):
             raise ValueError(
                 f"a_agg has T={a_agg.shape[1]} steps but pixels have T={pixels.shape[1]}"
             )
-        embed = self.encoder(pixels)
+        if embed is None:
+            embed = self.encoder(pixels)
         return self.rssm.observe(embed, a_agg, is_first, state)
 
     def loss(
-        self, pixels: Tensor, a_agg: Tensor | None, is_first: Tensor
+        self,
+        pixels: Tensor,
+        a_agg: Tensor | None,
+        is_first: Tensor,
+        embed: Tensor | None = None,
+        decode: Tensor | None = None,
     ) -> tuple[Tensor, dict[str, float], RSSMState]:
-        """L_dyn (Eq. 6): -ln p(o_t | z_t) + beta_z * KL-balanced L_z; returns the posterior too."""
-        post, prior = self.observe(pixels, a_agg, is_first)
-        recon = self.decoder(self.rssm.feature(post))
-        nll = image_nll(recon, pixels)
+        """L_dyn (Eq. 6): -ln p(o_t | z_t) + beta_z * KL-balanced L_z; returns the posterior too.
+
+        ``decode``: optional long [B, k] time indices; the image term is then the mean over
+        those k frames of each clip only (an unbiased estimate of the mean over all T, for
+        k / T of the decoder's cost). ``embed``: see :meth:`observe`."""
+        post, prior = self.observe(pixels, a_agg, is_first, embed=embed)
+        feat, target = self.rssm.feature(post), pixels
+        if decode is not None:
+            feat, target = select_frames(feat, decode), select_frames(pixels, decode)
+        recon = self.decoder(feat)
+        nll = image_nll(recon, target)
         kl_loss, kl = self.rssm.kl_loss(post, prior)
         loss = nll + self.cfg.kl_weight * kl_loss
         metrics = {

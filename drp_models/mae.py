@@ -22,6 +22,7 @@ from drp_models.dae import (
     DualAttentionBlock,
     DualAttentionEncoder,
     check_atomic_inputs,
+    clip_time,
 )
 
 ATOMIC_KEYS = ("atomic_flow", "atomic_coords", "atomic_mask")
@@ -95,32 +96,39 @@ class MotionMAE(nn.Module):
             return random_token_mask(valid[..., 0], self.cfg.mask_ratio, generator)[..., None]
         return random_token_mask(valid, self.cfg.mask_ratio, generator)
 
-    def reconstruct(self, flow: Tensor, coords: Tensor, mask: Tensor, masked: Tensor) -> Tensor:
-        """Predicted patches [B, T, K, P, P, 2] (flow / flow_scale units), ``masked`` hidden."""
+    def reconstruct(self, flow: Tensor, coords: Tensor, mask: Tensor, masked: Tensor,
+                    positions: Tensor | None = None, segments: Tensor | None = None) -> Tensor:
+        """Predicted patches [B, T, K, P, P, 2] (flow / flow_scale units), ``masked`` hidden.
+
+        ``positions`` / ``segments``: the clip's time structure (``dae.clip_time``)."""
         valid = mask > 0.5
-        out = self.encoder(flow, coords, mask, visible=~masked)
+        out = self.encoder(flow, coords, mask, visible=~masked, positions=positions,
+                           segments=segments)
         b, t, k = mask.shape
+        positions, time_ok = clip_time(self.cfg, b, t, positions, segments, flow.device)
         tok = self.dec_in(out.tokens)
         tok = torch.where(masked[..., None], self.mask_token.to(tok.dtype), tok)
         safe_coords = torch.where(valid[..., None], coords.to(tok.dtype), 0.0)
-        temp = self.dec_temp[:t][None, :, None]
+        temp = self.dec_temp[positions][:, :, None]
         tok = tok + self.dec_coord(safe_coords) + temp
         mat = self.dec_in(out.mat)[:, :, None] + temp
         z = torch.cat([mat, tok], 2)
         key_ok = torch.cat([torch.ones_like(valid[..., :1]), valid], 2)
         for block in self.dec_blocks:
-            z = block(z, key_ok)
+            z = block(z, key_ok, time_ok)
         pred = self.dec_out(self.dec_norm(z[:, :, 1:]))
         p = self.cfg.patch_size
         return pred.reshape(b, t, k, p, p, 2)
 
-    def loss(self, batch: dict, generator: torch.Generator | None = None
+    def loss(self, batch: dict, generator: torch.Generator | None = None,
+             positions: Tensor | None = None, segments: Tensor | None = None
              ) -> tuple[Tensor, dict[str, float]]:
-        """L_MAE (Eq. 5) on a batch with atomic_flow / atomic_coords / atomic_mask [B, T, ...]."""
+        """L_MAE (Eq. 5) on a batch with atomic_flow / atomic_coords / atomic_mask [B, T, ...]
+        (``positions`` / ``segments``: the clips' time structure, see ``dae.clip_time``)."""
         flow, coords, mask = atomic_inputs(batch)
-        check_atomic_inputs(self.cfg, flow, coords, mask)
+        check_atomic_inputs(self.cfg, flow, coords, mask, positions is not None)
         masked = self.sample_mask(mask, generator)
-        pred = self.reconstruct(flow, coords, mask, masked)
+        pred = self.reconstruct(flow, coords, mask, masked, positions, segments)
         valid = mask > 0.5
         target = torch.where(valid[..., None, None, None], flow.float() / self.cfg.flow_scale, 0.0)
         loss = mae_loss(pred, target, masked)
@@ -132,7 +140,8 @@ class MotionMAE(nn.Module):
         }
         return loss, metrics
 
-    def aggregate(self, batch: dict) -> Tensor:
+    def aggregate(self, batch: dict, positions: Tensor | None = None,
+                  segments: Tensor | None = None) -> Tensor:
         """a^agg [B, T, dim]: the DAE's [MAT] with every valid token visible (no masking)."""
         flow, coords, mask = atomic_inputs(batch)
-        return self.encoder(flow, coords, mask).mat
+        return self.encoder(flow, coords, mask, positions=positions, segments=segments).mat

@@ -132,6 +132,7 @@ class ConvDecoder(nn.Module):
         lead = feat.shape[:-1]
         x = self.linear(feat.reshape(-1, self.feature_dim))
         x = x.reshape(-1, 32 * self.cfg.cnn_depth, 1, 1)
+        x = x.contiguous(memory_format=torch.channels_last)  # faster transposed convs on CPU
         x = self.net(x).permute(0, 2, 3, 1)
         s, c = self.cfg.image_size, self.cfg.channels
         return x.reshape(*lead, s, s, c)

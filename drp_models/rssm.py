@@ -157,11 +157,15 @@ class RSSM(nn.Module):
         return logits
 
     def _sample(self, logits: Tensor) -> Tensor:
-        """Straight-through one-hot sample [..., S*C] from logits [..., S, C]."""
+        """Straight-through one-hot sample [..., S*C] from logits [..., S, C].
+
+        The class is drawn by inverse CDF (one uniform per variable against the cumulative
+        probabilities): the same distribution as ``torch.multinomial``, several times cheaper
+        for the many small batches of a sequence loop."""
         probs = logits.softmax(-1)
-        flat = probs.reshape(-1, self.cfg.classes)
-        idx = torch.multinomial(flat.detach(), 1).squeeze(-1)
-        onehot = F.one_hot(idx, self.cfg.classes).to(probs.dtype).reshape(probs.shape)
+        u = torch.rand(probs.shape[:-1], device=probs.device, dtype=probs.dtype)
+        idx = (probs.detach().cumsum(-1) < u[..., None]).sum(-1).clamp(max=self.cfg.classes - 1)
+        onehot = F.one_hot(idx, self.cfg.classes).to(probs.dtype)
         sample = onehot + probs - probs.detach()
         return sample.reshape(*logits.shape[:-2], self.cfg.stoch_dim)
 
@@ -196,10 +200,10 @@ class RSSM(nn.Module):
         """One filtering step: returns (posterior q(z_t | z_{t-1}, a_{t-1}, o_t), prior)."""
         lead = tuple(prev.deter.shape[:-1])
         act = self._check_action(prev_action, lead, prev.deter)
-        if is_first is not None:
-            first = is_first.to(torch.bool).reshape(lead)
-            prev = RSSMState.where(first, _zeros_like(prev), prev)  # initial() is all zeros
-            act = torch.where(first[..., None], torch.zeros_like(act), act)
+        if is_first is not None:  # back to initial() (all zeros) where an episode starts
+            keep = (~is_first.to(torch.bool).reshape(lead))[..., None].to(prev.deter.dtype)
+            prev = RSSMState(prev.deter * keep, prev.stoch * keep, prev.logits * keep[..., None])
+            act = act * keep.to(act.dtype)
         prior = self.img_step(prev, act if self.action_dim else None)
         if embed.shape[-1] != self.embed_dim:
             raise ValueError(
@@ -284,9 +288,3 @@ class RSSM(nn.Module):
             lhs = lhs.clamp(min=free)
             rhs = rhs.clamp(min=free)
         return a * lhs + (1.0 - a) * rhs, kl_value
-
-
-def _zeros_like(state: RSSMState) -> RSSMState:
-    return RSSMState(
-        torch.zeros_like(state.deter), torch.zeros_like(state.stoch), torch.zeros_like(state.logits)
-    )

@@ -61,6 +61,7 @@ def test_sample_shapes_and_dtypes():
         "reward": (np.float32, (5, 10)),
         "is_first": (np.bool_, (5, 10)),
         "is_terminal": (np.bool_, (5, 10)),
+        "episode_step": (np.int32, (5, 10)),
     }
     assert set(batch) == set(expected)
     for key, (dtype, shape) in expected.items():

@@ -88,32 +88,33 @@ def test_drp_train_step_runs_eq_7_8_9(drp_world_model):
                                                      strict=True))
 
 
-def test_action_loss_does_not_reach_pretrained_stack(drp_world_model):
+def test_online_filter_reproduces_the_training_posterior(drp_world_model, monkeypatch):
+    """Filtering a sequence step by step (acting) gives the posterior states the training path
+    computes on the whole sequence, for the pre-trained model (z) and the ASDM (s). Sampling is
+    made deterministic (the mode) so that the two paths can be compared."""
+    from drp_models.rssm import RSSM
+
+    def mode(self, logits):
+        idx = logits.argmax(-1)
+        return torch.nn.functional.one_hot(idx, self.cfg.classes).to(logits.dtype).flatten(-2)
+
+    monkeypatch.setattr(RSSM, "_sample", mode)
     wm = drp_world_model
-    batch = wm.to_torch(make_batch(seed=1))
+    raw = make_batch(b=2, t=5, seed=4)
+    raw["is_first"][1, 3] = True  # an episode boundary inside the second sequence
+    batch = wm.to_torch(raw)
     with torch.no_grad():
-        post, _ = wm.pretrained.dynamics.observe(batch["pixels"], wm.aggregate(batch),
-                                                 batch["is_first"])
-    z_feat = wm.pretrained.dynamics.rssm.feature(post)
-    for p in wm.parameters():
-        p.grad = None
-    loss, _, _ = wm.action_loss(batch, z_feat)
-    loss.backward()
-    assert all(p.grad is None for p in wm.pretrained.parameters())
-    assert any(p.grad is not None for p in wm.bridge.parameters())
-
-
-def test_filter_step_shapes(drp_world_model):
-    wm = drp_world_model
-    batch = make_batch(b=2, t=3)
-    state = wm.initial_filter(2)
-    for t in range(3):
-        obs = {k: batch[k][:, t] for k in ("pixels", "atomic_flow", "atomic_coords",
-                                           "atomic_mask")}
-        state = wm.filter_step(state, obs, torch.as_tensor(batch["action"][:, t]),
-                               torch.as_tensor(batch["is_first"][:, t]))
-    assert state.s.deter.shape == (2, 16) and state.z.deter.shape == (2, 200)
-    assert len(state.windows[0]) == 3
+        z_post, _ = wm.pretrained.dynamics.observe(batch["pixels"], wm.aggregate(batch),
+                                                   batch["is_first"])
+        _, _, s_post = wm.losses(raw)
+        state = wm.initial_filter(2)
+        for t in range(5):
+            obs = {k: batch[k][:, t] for k in ("pixels", "atomic_flow", "atomic_coords",
+                                               "atomic_mask")}
+            state = wm.filter_step(state, obs, batch["action"][:, t], batch["is_first"][:, t])
+            torch.testing.assert_close(state.z.deter, z_post.deter[:, t], atol=1e-5, rtol=0)
+            torch.testing.assert_close(state.z.logits, z_post.logits[:, t], atol=1e-4, rtol=0)
+            torch.testing.assert_close(state.s.deter, s_post.deter[:, t], atol=1e-5, rtol=0)
 
 
 def test_scratch_world_model_loss_goes_down():

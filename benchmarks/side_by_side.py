@@ -1,0 +1,87 @@
+"""Timing two versions of the code side by side: a git ref checked out beside the working tree.
+
+Speeds on a shared 2-core machine drift by up to ~1.5x over an hour, so a speed-up is only
+meaningful when both versions run in the same session, alternating. :func:`checkout` puts a ref
+into a temporary worktree; :func:`run_worker` runs a benchmark script in worker mode against a
+source tree (that tree first on ``sys.path``) and returns the JSON line it prints;
+:func:`alternate` runs old and new in turns and reports each round and the median ratio.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shlex
+import statistics
+import subprocess
+import sys
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@contextlib.contextmanager
+def checkout(ref: str) -> Iterator[Path]:
+    """A temporary ``git worktree`` of ``ref`` (removed afterwards)."""
+    tmp = Path(tempfile.mkdtemp(prefix="drp-baseline-"))
+    tree = tmp / "tree"
+    try:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(tree),
+                        ref], check=True, capture_output=True, text=True)
+    except subprocess.CalledProcessError as err:
+        raise SystemExit(f"cannot check out {ref!r}: {err.stderr.strip()}") from err
+    try:
+        yield tree
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)],
+                       capture_output=True)
+        with contextlib.suppress(OSError):
+            tmp.rmdir()
+
+
+def run_worker(script: Path, tree: Path, args: list[str], threads: int | None,
+               timeout: float | None = None) -> dict:
+    """Run ``script --worker-tree tree *args`` in a fresh interpreter; its last JSON line."""
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    if threads:
+        env["OMP_NUM_THREADS"] = str(threads)
+    cmd = [sys.executable, str(script), "--worker-tree", str(tree), *args]
+    proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+    if proc.returncode != 0:
+        raise RuntimeError(f"worker failed ({shlex.join(cmd)}):\n{proc.stderr[-3000:]}")
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    if not lines:
+        raise RuntimeError(f"worker printed no result ({shlex.join(cmd)}):\n{proc.stdout[-2000:]}")
+    return json.loads(lines[-1])
+
+
+def alternate(rounds: int, measure_old: Callable[[], dict], measure_new: Callable[[], dict],
+              key: str, label: str) -> dict:
+    """Run old, new, old, new, ... ``rounds`` times; print each and the median of old / new.
+
+    ``key`` names the figure (seconds per update: lower is better) in the workers' results."""
+    olds, news = [], []
+    for r in range(rounds):
+        old, new = measure_old(), measure_new()
+        olds.append(old[key])
+        news.append(new[key])
+        print(f"  {label} round {r + 1}: baseline {old[key]:.3f} s, this tree {new[key]:.3f} s, "
+              f"speed-up {old[key] / new[key]:.2f}x", flush=True)
+    ratios = [o / n for o, n in zip(olds, news, strict=True)]
+    result = {"baseline_s": statistics.median(olds), "new_s": statistics.median(news),
+              "median_speedup": statistics.median(ratios), "speedups": ratios}
+    print(f"  {label}: median baseline {result['baseline_s']:.3f} s, this tree "
+          f"{result['new_s']:.3f} s, median speed-up {result['median_speedup']:.2f}x "
+          f"over {rounds} rounds", flush=True)
+    return result
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory so far, MiB (Linux ``ru_maxrss`` is in KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
