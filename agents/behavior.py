@@ -24,6 +24,7 @@ Details:
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 
@@ -33,7 +34,9 @@ from torch.distributions import Normal, TanhTransform, TransformedDistribution
 from torch.nn import functional as F
 
 from agents.config import FinetuneConfig
+from drp_models.device import autocast
 from drp_models.networks import MLP
+from drp_models.optim import adam
 from drp_models.rssm import RSSMState
 
 
@@ -131,10 +134,10 @@ class ActorCritic(nn.Module):
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.return_norm = ReturnNormalizer(config.return_norm_decay, config.return_norm_low,
                                             config.return_norm_high, config.return_norm_limit)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr,
-                                          eps=config.adam_eps)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr,
-                                           eps=config.adam_eps)
+        self.actor_opt = adam(self.actor.parameters(), config.actor_lr, config.adam_eps,
+                              config.fused_adam)
+        self.critic_opt = adam(self.critic.parameters(), config.critic_lr, config.adam_eps,
+                               config.fused_adam)
         self.updates = 0
 
     def imagine(self, world_model: nn.Module, start: RSSMState, horizon: int
@@ -178,10 +181,14 @@ class ActorCritic(nn.Module):
         return actor_loss, critic_loss, metrics
 
     def train_step(self, world_model: nn.Module, start: RSSMState) -> dict[str, float]:
-        """Imagine from the posterior ``start`` [B, T] (flattened) and update critic and actor."""
+        """Imagine from the posterior ``start`` [B, T] (flattened) and update critic and actor.
+
+        Under bf16 autocast on CUDA (``amp``) and on CPUs with native bf16 (``cpu_bf16``)."""
         cfg = self.config
         flat = start.detach().reshape_lead(-1)
-        actor_loss, critic_loss, metrics = self.losses(world_model, flat)
+        device = flat.deter.device
+        with autocast(device, cpu=cfg.cpu_bf16) if cfg.amp else contextlib.nullcontext():
+            actor_loss, critic_loss, metrics = self.losses(world_model, flat)
         actor_params = list(self.actor.parameters())
         critic_params = list(self.critic.parameters())
         self.actor_opt.zero_grad(set_to_none=True)

@@ -118,7 +118,12 @@ class FinetuneConfig:
     eval_video: bool = True  # write an mp4 of the first evaluation episode
     episode_steps: int | None = None  # override the training env's episode length (None: env's)
     eval_episode_steps: int | None = None  # override the evaluation episode length
-    amp: bool = True  # bf16 autocast on CUDA (never on CPU)
+    amp: bool = True  # bf16 autocast on CUDA (and on CPU where cpu_bf16 says)
+    # bf16 autocast of imagination + actor-critic on CPUs with native bf16 (AMX / AVX512-BF16;
+    # ignored elsewhere). Measured: the behaviour update ~1.5x faster; the world model's convs,
+    # attention and small recurrent steps are slower in bf16 on CPU, so they stay float32.
+    cpu_bf16: bool = True
+    fused_adam: bool = True  # PyTorch's fused Adam kernel where available (same update rule)
 
     # --- update cost (docs/speed.md) ------------------------------------------------------------
     # Fraction of each sequence's frames whose image term (Eq. 8 and 9) is decoded; the rest

@@ -40,9 +40,10 @@ from agents.config import FinetuneConfig
 from agents.context import ContextDecoder, ContextEncoder
 from agents.variants import ATOMIC_KEYS, Variant
 from drp_models.config import ImageConfig, RSSMConfig
-from drp_models.device import autocast
+from drp_models.device import autocast, no_autocast
 from drp_models.latent_dynamics import sample_frames, select_frames
 from drp_models.networks import MLP, ConvEncoder, image_nll
+from drp_models.optim import adam
 from drp_models.rssm import RSSM, RSSMState
 
 
@@ -161,15 +162,16 @@ class WorldModel(nn.Module):
 
     def _make_optimizers(self) -> dict[str, torch.optim.Optimizer]:
         cfg = self.config
-        opts = {"asdm": torch.optim.Adam(self.asdm_parameters(), lr=cfg.model_lr,
-                                         eps=cfg.adam_eps)}
+
+        def make(params, lr: float) -> torch.optim.Optimizer:
+            return adam(params, lr, cfg.adam_eps, cfg.fused_adam)
+
+        opts = {"asdm": make(self.asdm_parameters(), cfg.model_lr)}
         if self.pretrained is not None:
             if self.variant.uses_dae:
-                opts["dae"] = torch.optim.Adam(self.pretrained.mae.parameters(), lr=cfg.dae_lr,
-                                               eps=cfg.adam_eps)
+                opts["dae"] = make(self.pretrained.mae.parameters(), cfg.dae_lr)
             dyn_lr = cfg.model_lr if self.variant.reinit_dynamics else cfg.dynamics_lr
-            opts["dynamics"] = torch.optim.Adam(self.pretrained.dynamics.parameters(), lr=dyn_lr,
-                                                eps=cfg.adam_eps)
+            opts["dynamics"] = make(self.pretrained.dynamics.parameters(), dyn_lr)
         return opts
 
     # --------------------------------------------------------------------------- the stack
@@ -312,7 +314,8 @@ class WorldModel(nn.Module):
         target = batch["reward"].float()
         metrics: dict[str, float] = {}
         if self.intrinsic is not None and z_feat is not None:
-            bonus = self.intrinsic(z_feat.float()).to(target.device)
+            with no_autocast(self.device):  # the kNN queue is float32
+                bonus = self.intrinsic(z_feat.detach().float()).to(target.device)
             target = target + cfg.intrinsic_weight * bonus
             metrics["wm/intrinsic_bonus"] = float(bonus.mean())
         reward_pred = self.reward(feat).squeeze(-1).float()

@@ -1,38 +1,48 @@
-"""Pre-training throughput: training clips (T=25) per second, forward + backward + Adam step.
+"""Pre-training throughput and memory: seconds per `drp pretrain` update (Algorithm 1).
 
-For each model preset and batch size, a `DRPModel` is trained on synthetic batches of the right
-shapes (pixels uint8 [B, T, 64, 64, 3], atomic_flow [B, T, K, P, P, 2], ...) exactly as the loop
-of `drp_models.pretrain` does it (`DRPModel.losses`, gradient clipping, Adam; bf16 autocast on
-CUDA). The data pipeline is left out: `ClipSampler.sample` costs well under a millisecond.
+For a model preset and batch size, a ``DRPModel`` is trained on synthetic clips with the shapes
+`ClipSampler.sample` returns (pixels uint8 [B, T, 64, 64, 3], atomic_flow [B, T, K, P, P, 2],
+...) as the loop of ``drp_models.pretrain`` does it: ``DRPModel.losses`` of the stage,
+gradient clipping, Adam (bf16 autocast on CUDA). The data pipeline is left out
+(`ClipSampler.sample` costs well under a millisecond). Stages: ``deconstruct`` (L_MAE, Eq. 5),
+``recompose`` (L_dyn, Eq. 6, through a^agg into the DAE) and ``joint``; the default sequential
+schedule spends ``deconstruct_fraction`` (0.5) of its steps on the first and the rest on the
+second, so the ``schedule`` row is their mean. Each measurement runs in a fresh process.
 
-Defaults: small at batch 16; paper at batch 16 and 4. The device is CUDA when present, else CPU.
-A batch that does not fit in GPU memory is reported as OOM and the next one runs.
+``--baseline-ref REF`` times REF (checked out into a temporary worktree) and this tree in
+turns, ``--rounds`` rounds, and prints every round and the median speed-up. ``--set
+key=value`` sets PretrainConfig fields of this tree (e.g. ``decode_fraction=0.25``).
 
 Run::
 
-    python benchmarks/pretrain_throughput.py
-    python benchmarks/pretrain_throughput.py --presets paper --batch-sizes 16 8 --steps 10
+    python benchmarks/pretrain_throughput.py --presets small --device cpu
+    python benchmarks/pretrain_throughput.py --presets small --device cpu --baseline-ref 18b905d
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import json
+import os
 import shlex
 import sys
 import time
+from pathlib import Path
 
-import torch
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
 
-from drp_models.config import get_preset
-from drp_models.device import autocast, default_device
-from drp_models.model import DRPModel
+from side_by_side import ROOT, alternate, checkout, peak_rss_mib, run_worker  # noqa: E402
 
-DEFAULT_BATCHES = {"small": [16], "paper": [16, 4]}
+STAGES = {"deconstruct": ("deconstruct",), "recompose": ("recompose",),
+          "joint": ("deconstruct", "recompose")}
 
 
-def synthetic_batch(cfg, batch_size: int, seq_len: int, device: torch.device) -> dict:
+def synthetic_batch(cfg, batch_size: int, seq_len: int, device):
     """Random clips with the shapes and dtypes `ClipSampler.sample` returns."""
+    import torch
+
     g = torch.Generator().manual_seed(0)
     k, p, s = cfg.dae.num_points, cfg.dae.patch_size, cfg.image.image_size
     mask = torch.ones(batch_size, seq_len, k)
@@ -50,80 +60,151 @@ def synthetic_batch(cfg, batch_size: int, seq_len: int, device: torch.device) ->
     return {key: value.to(device) for key, value in batch.items()}
 
 
-def measure(preset: str, batch_size: int, seq_len: int, steps: int, warmup: int,
-            device: torch.device, amp: bool) -> dict:
-    """Clips/s of pre-training updates for one preset and batch size."""
-    torch.manual_seed(0)
-    cfg = get_preset(preset)
-    model = DRPModel(cfg).to(device).train()
-    optimizer = torch.optim.Adam(model.parameters(), lr=3e-4, eps=1e-5)
-    masking = torch.Generator(device=device).manual_seed(0)
-    batch = synthetic_batch(cfg, batch_size, seq_len, device)
-    ctx = autocast(device) if amp else contextlib.nullcontext()
+def worker(args: argparse.Namespace) -> dict:
+    """Time one preset / batch / stage with the code of ``args.worker_tree``."""
+    sys.path.insert(0, str(Path(args.worker_tree).resolve()))
+    import torch
 
-    def update() -> float:
-        with ctx:
-            loss, _ = model.losses(batch, generator=masking)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from drp_models.config import get_preset
+    from drp_models.device import autocast, default_device
+    from drp_models.model import DRPModel
+    from drp_models.pretrain import PretrainConfig
+
+    overrides = {}
+    for pair in args.set or []:
+        key, value = pair.split("=", 1)
+        overrides[key] = type(getattr(PretrainConfig(), key))(value)
+    cfg = PretrainConfig(**overrides)  # this tree's defaults (+ --set)
+    device = torch.device(args.device) if args.device else default_device()
+    torch.manual_seed(0)
+    model_cfg = get_preset(args.preset)
+    model = DRPModel(model_cfg).to(device).train()
+    try:  # the optimizer `drp pretrain` builds in this tree
+        from drp_models.optim import adam
+
+        optimizer = adam(model.parameters(), cfg.lr, cfg.adam_eps, cfg.fused_adam)
+    except ImportError:
+        optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
+    extra = {"decode_fraction": cfg.decode_fraction} if hasattr(cfg, "decode_fraction") else {}
+    masking = torch.Generator(device=device).manual_seed(0)
+    batch = synthetic_batch(model_cfg, args.batch_size, args.seq_len, device)
+    amp = autocast(device) if cfg.amp else contextlib.nullcontext()
+    stages = STAGES[args.stage]
+
+    def update() -> None:
+        with amp:
+            loss, _ = model.losses(batch, generator=masking, stages=stages, **extra)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 100.0)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         optimizer.step()
-        return float(loss.detach())
 
-    for _ in range(warmup):
-        update()
+    def sync() -> None:
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
+    try:
+        for _ in range(args.warmup):
+            update()
+        sync()
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        start = time.perf_counter()
+        for _ in range(args.steps):
+            update()
+        sync()
+    except RuntimeError as err:
+        if "out of memory" not in str(err).lower():
+            raise
+        return {"oom": str(err).splitlines()[0]}
+    seconds = (time.perf_counter() - start) / args.steps
+    result = {"s_per_update": seconds, "clips_per_s": args.batch_size / seconds,
+              "device": str(device), "threads": torch.get_num_threads(),
+              "params_M": sum(p.numel() for p in model.parameters()) / 1e6,
+              "peak_rss_mib": peak_rss_mib()}
     if device.type == "cuda":
-        torch.cuda.synchronize(device)
-        torch.cuda.reset_peak_memory_stats(device)
-    start = time.perf_counter()
-    for _ in range(steps):
-        update()
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    seconds = (time.perf_counter() - start) / steps
-    result = {"preset": preset, "batch": batch_size, "s_per_update": seconds,
-              "clips_per_s": batch_size / seconds,
-              "params_M": sum(p.numel() for p in model.parameters()) / 1e6}
-    if device.type == "cuda":
-        result["peak_GiB"] = torch.cuda.max_memory_allocated(device) / 2**30
+        result["peak_cuda_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
+        result["gpu"] = torch.cuda.get_device_name(device)
     return result
 
 
-def main(argv: list[str] | None = None) -> None:
+def _worker_args(args, preset: str, batch: int, stage: str, with_set: bool) -> list[str]:
+    out = ["--preset", preset, "--batch-size", str(batch), "--stage", stage,
+           "--seq-len", str(args.seq_len), "--steps", str(args.steps),
+           "--warmup", str(args.warmup)]
+    if args.device:
+        out += ["--device", args.device]
+    if args.threads:
+        out += ["--threads", str(args.threads)]
+    for pair in (args.set or []) if with_set else []:
+        out += ["--set", pair]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--presets", nargs="+", default=["small", "paper"])
-    parser.add_argument("--batch-sizes", nargs="+", type=int, default=None,
-                        help="batch sizes for every preset (default: small 16; paper 16 and 4)")
+    parser.add_argument("--presets", nargs="+", default=["small"])
+    parser.add_argument("--batch-sizes", nargs="+", type=int, default=[16])
+    parser.add_argument("--stages", nargs="+", default=["deconstruct", "recompose"],
+                        choices=sorted(STAGES))
     parser.add_argument("--seq-len", type=int, default=25, help="clip length T (Table 5: 25)")
-    parser.add_argument("--steps", type=int, default=3, help="timed updates per case")
+    parser.add_argument("--steps", type=int, default=5, help="timed updates per measurement")
     parser.add_argument("--warmup", type=int, default=1, help="untimed updates first")
     parser.add_argument("--device", default=None, help="default: cuda if available, else cpu")
-    parser.add_argument("--no-amp", action="store_true", help="fp32 on CUDA (no bf16 autocast)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="PretrainConfig field of this tree (repeatable)")
+    parser.add_argument("--baseline-ref", default=None, help="git ref to time side by side")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--json", default=None, help="also write the results to this file")
+    parser.add_argument("--worker-tree", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--preset", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--batch-size", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--stage", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device(args.device) if args.device else default_device()
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
-    amp = device.type == "cuda" and not args.no_amp
-    print(f"device: {name}  torch {torch.__version__}  threads {torch.get_num_threads()}  "
-          f"amp(bf16): {amp}  T={args.seq_len}  steps={args.steps} (+{args.warmup} warm-up)")
-    print(f"{'preset':<7} {'batch':>5} {'params(M)':>9} {'s/update':>9} {'clips/s':>9} "
-          f"{'peak GiB':>8}")
-    for preset in args.presets:
-        for batch_size in args.batch_sizes or DEFAULT_BATCHES.get(preset, [16]):
-            try:
-                r = measure(preset, batch_size, args.seq_len, args.steps, args.warmup, device, amp)
-            except torch.cuda.OutOfMemoryError:
-                print(f"{preset:<7} {batch_size:>5} {'':>9} {'OOM':>9}")
-                torch.cuda.empty_cache()
+    if args.worker_tree:
+        print(json.dumps(worker(args)), flush=True)
+        return 0
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    script = Path(__file__).resolve()
+    command = "python " + shlex.join([f"benchmarks/{script.name}",
+                                      *(argv if argv is not None else sys.argv[1:])])
+    results: dict[str, dict] = {}
+    cases = [(p, b, s) for p in args.presets for b in args.batch_sizes for s in args.stages]
+    if args.baseline_ref:
+        with checkout(args.baseline_ref) as base:
+            for p, b, s in cases:
+                name = f"{p} batch {b} {s}"
+                print(f"{name}: {args.baseline_ref} against this tree", flush=True)
+                results[name] = alternate(
+                    args.rounds,
+                    lambda p=p, b=b, s=s: run_worker(script, base,
+                                                     _worker_args(args, p, b, s, False),
+                                                     args.threads),
+                    lambda p=p, b=b, s=s: run_worker(script, ROOT,
+                                                     _worker_args(args, p, b, s, True),
+                                                     args.threads),
+                    "s_per_update", name)
+    else:
+        print(f"{'case':<28} {'s/update':>9} {'clips/s':>8} {'peak RSS MiB':>13} "
+              f"{'peak CUDA GiB':>14}")
+        for p, b, s in cases:
+            name = f"{p} batch {b} {s}"
+            r = run_worker(script, ROOT, _worker_args(args, p, b, s, True), args.threads)
+            results[name] = r
+            if "oom" in r:
+                print(f"{name:<28} OOM")
                 continue
-            peak = f"{r['peak_GiB']:8.2f}" if "peak_GiB" in r else f"{'-':>8}"
-            print(f"{preset:<7} {batch_size:>5} {r['params_M']:9.2f} {r['s_per_update']:9.3f} "
-                  f"{r['clips_per_s']:9.2f} {peak}", flush=True)
-    print("reproduce: python benchmarks/pretrain_throughput.py "
-          + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])))
+            cuda = f"{r['peak_cuda_gib']:14.2f}" if "peak_cuda_gib" in r else f"{'-':>14}"
+            print(f"{name:<28} {r['s_per_update']:9.3f} {r['clips_per_s']:8.1f} "
+                  f"{r['peak_rss_mib']:13.0f} {cuda}", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
+    print(f"command: {command}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -14,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from drp_models.config import ModelConfig
-from drp_models.latent_dynamics import LatentDynamicsModel
+from drp_models.latent_dynamics import LatentDynamicsModel, sample_frames
 from drp_models.mae import MotionMAE
 
 STAGES: tuple[str, ...] = ("deconstruct", "recompose")
@@ -38,11 +38,13 @@ class DRPModel(nn.Module):
         batch: dict,
         generator: torch.Generator | None = None,
         stages: Sequence[str] = STAGES,
+        decode_fraction: float = 1.0,
     ) -> tuple[Tensor, dict[str, float]]:
         """Total pre-training loss of the chosen ``stages`` and its metrics (floats).
 
         ``batch`` holds pixels, atomic_flow, atomic_coords, atomic_mask and is_first, each with
-        [B, T] leading; ``generator`` drives the MAE masking.
+        [B, T] leading; ``generator`` drives the MAE masking and the choice of the decoded
+        frames (``decode_fraction`` of each clip's frames enter the image term of L_dyn).
         """
         stages = tuple(stages)
         bad = [s for s in stages if s not in STAGES]
@@ -63,7 +65,10 @@ class DRPModel(nn.Module):
                 a_agg = self.aggregate(batch)
                 if self.config.detach_agg:
                     a_agg = a_agg.detach()
-            l_dyn, m, _ = self.dynamics.loss(batch["pixels"], a_agg, batch["is_first"])
+            b, t = batch["pixels"].shape[:2]
+            decode = sample_frames(b, t, decode_fraction, generator, batch["pixels"].device)
+            l_dyn, m, _ = self.dynamics.loss(batch["pixels"], a_agg, batch["is_first"],
+                                             decode=decode)
             total = l_dyn if total is None else total + l_dyn
             metrics.update(m)
         assert total is not None

@@ -131,8 +131,13 @@ class ConvDecoder(nn.Module):
             )
         lead = feat.shape[:-1]
         x = self.linear(feat.reshape(-1, self.feature_dim))
-        x = x.reshape(-1, 32 * self.cfg.cnn_depth, 1, 1)
+        # The first transposed conv reads a 1 x 1 map: it is a matrix product with its weight
+        # (the same function as the conv, several times faster on CPU than the conv kernel).
+        first = self.net[0]
+        cout, k = first.out_channels, first.kernel_size[0]
+        x = x @ first.weight.reshape(x.shape[-1], cout * k * k)
+        x = (x.reshape(-1, cout, k, k) + first.bias[:, None, None])
         x = x.contiguous(memory_format=torch.channels_last)  # faster transposed convs on CPU
-        x = self.net(x).permute(0, 2, 3, 1)
+        x = self.net[1:](x).permute(0, 2, 3, 1)
         s, c = self.cfg.image_size, self.cfg.channels
         return x.reshape(*lead, s, s, c)

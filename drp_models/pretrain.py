@@ -60,6 +60,7 @@ from drp_models.command_errors import report, report_interrupt, user_error_messa
 from drp_models.config import ModelConfig, config_from_dict, config_to_dict, get_preset
 from drp_models.device import autocast, default_device
 from drp_models.device_arg import parse_device
+from drp_models.optim import adam
 from drp_models.pretrained import config_differences, save_pretrained
 from drp_models.run_lock import RunLock
 from drp_models.runs import CONFIG_FILE, RunLogger, read_metrics
@@ -108,6 +109,10 @@ class PretrainConfig:
     seed: int = 0
     amp: bool = True  # bf16 autocast on CUDA (never on CPU)
     device: str | None = None  # default: cuda if available, else cpu
+    # fraction of each clip's frames whose image term of L_dyn (Eq. 6) is decoded: 1.0 is the
+    # paper's loss, below 1 an unbiased estimate at that fraction of the decoder's cost
+    decode_fraction: float = 1.0
+    fused_adam: bool = True  # PyTorch's fused Adam kernel where available (same update rule)
     progress: bool = True  # tqdm progress bar (rank 0)
 
     def __post_init__(self) -> None:
@@ -122,6 +127,9 @@ class PretrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"PretrainConfig.{name} must be an int >= 1, got {value!r}")
+        if not 0.0 < self.decode_fraction <= 1.0:
+            raise ValueError(f"PretrainConfig.decode_fraction must be in (0, 1], got "
+                             f"{self.decode_fraction}")
         if self.lr <= 0 or self.adam_eps <= 0 or self.grad_clip <= 0:
             raise ValueError("PretrainConfig.lr, adam_eps and grad_clip must be > 0")
 
@@ -302,8 +310,10 @@ class _Losses(torch.nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, batch: dict, generator: torch.Generator, stages: tuple[str, ...]):
-        return self.model.losses(batch, generator=generator, stages=stages)
+    def forward(self, batch: dict, generator: torch.Generator, stages: tuple[str, ...],
+                decode_fraction: float = 1.0):
+        return self.model.losses(batch, generator=generator, stages=stages,
+                                 decode_fraction=decode_fraction)
 
 
 def _to_device(batch: dict, device: torch.device) -> dict:
@@ -463,7 +473,7 @@ def _pretrain(cfg: PretrainConfig, logdir: Path) -> Path:
 
     # Line 1: initialize DAE (zeta), latent dynamics model (theta), image encoder and decoder.
     model = DRPModel(model_cfg).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
+    optimizer = adam(model.parameters(), cfg.lr, cfg.adam_eps, cfg.fused_adam)
     masking = torch.Generator(device=device)  # draws the MAE masks (Eq. 5)
     masking.manual_seed(cfg.seed * 1000 + ctx.rank)
     # Line 2: load the unlabeled video dataset D.
@@ -539,7 +549,7 @@ def _pretrain(cfg: PretrainConfig, logdir: Path) -> Path:
             # Lines 9-10: tokenize u_t^k, prepend [MAT], encode with the DAE (+ L_MAE, Eq. 5).
             # Line 11: a^agg_t from the updated [MAT]. Line 12: z_t ~ q(z_t | z_{t-1}, a^agg_{t-1},
             # o_t). Line 13: L_dyn of Eq. 6. (All inside DRPModel.losses, per `stages`.)
-            loss, metrics = losses(batch, masking, stages)
+            loss, metrics = losses(batch, masking, stages, cfg.decode_fraction)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -650,6 +660,7 @@ def config_from_args(args: argparse.Namespace) -> PretrainConfig:
         log_every=args.log_every, save_every=args.save_every, seed=args.seed,
         amp=not args.no_amp, device=args.device, progress=not args.quiet,
         adam_eps=defaults.adam_eps, grad_clip=defaults.grad_clip,
+        decode_fraction=args.decode_fraction,
     )
 
 
@@ -696,6 +707,8 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--save-every", type=int, default=d.save_every)
     parser.add_argument("--device", default=None, help="default: cuda if available, else cpu")
     parser.add_argument("--no-amp", action="store_true", help="no bf16 autocast on CUDA")
+    parser.add_argument("--decode-fraction", type=float, default=d.decode_fraction,
+                        help="fraction of each clip's frames decoded for L_dyn's image term")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

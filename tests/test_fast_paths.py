@@ -1,0 +1,115 @@
+"""The faster formulations compute the same function as the plain ones they replace, and the
+decoded-frames estimate is the mean over the frames it picks."""
+
+import math
+
+import pytest
+import torch
+
+from agents.context import ContextDecoder, ContextEncoder, CrossAttention
+from drp_models.config import ImageConfig, RSSMConfig
+from drp_models.latent_dynamics import sample_frames, select_frames
+from drp_models.networks import ConvDecoder, image_nll
+from drp_models.optim import adam
+from drp_models.rssm import RSSM
+
+
+def test_conv_decoder_first_layer_as_a_matrix_product():
+    torch.manual_seed(0)
+    dec = ConvDecoder(40, ImageConfig(cnn_depth=4))
+    feat = torch.randn(3, 5, 40)
+    plain = dec.net(dec.linear(feat.reshape(15, 40)).reshape(15, 128, 1, 1))
+    torch.testing.assert_close(dec(feat), plain.permute(0, 2, 3, 1).reshape(3, 5, 64, 64, 3),
+                               atol=1e-5, rtol=0)
+
+
+def _plain_cross_attention(layer: CrossAttention, x, context, frames):
+    """The per-frame reference: the context copied to every frame, then nn.MultiheadAttention."""
+    n, c, h, w = x.shape
+    ctx = context.repeat_interleave(frames, dim=0)
+    q = layer.norm_q(x.flatten(2).transpose(1, 2))
+    kv = layer.norm_kv(ctx.flatten(2).transpose(1, 2))
+    out = layer.attn(q, kv, kv, need_weights=False)[0]
+    return x + out.transpose(1, 2).reshape(n, c, h, w)
+
+
+def test_cross_attention_keys_once_per_sequence_match_per_frame_copies():
+    torch.manual_seed(0)
+    layer = CrossAttention(8, heads=2, drop=0.75).eval()
+    x, context = torch.randn(6, 8, 4, 4), torch.randn(2, 8, 4, 4)
+    torch.testing.assert_close(layer(x, context, frames=3),
+                               _plain_cross_attention(layer, x, context, 3), atol=1e-5, rtol=0)
+    layer.train()  # dropping: each frame keeps 25% of its own sequence's context tokens
+    changed = context.clone()
+    changed[1] += torch.randn_like(changed[1])
+    torch.manual_seed(5)
+    a = layer(x, context, frames=3)
+    torch.manual_seed(5)
+    b = layer(x, changed, frames=3)
+    torch.testing.assert_close(a[:3], b[:3])  # sequence 0 never reads sequence 1's context
+    assert not torch.allclose(a[3:], b[3:])
+    with pytest.raises(ValueError, match="contexts"):
+        layer(x, context, frames=2)
+
+
+def test_context_decoder_matches_per_frame_reference():
+    torch.manual_seed(0)
+    cfg = ImageConfig(cnn_depth=4)
+    enc, dec = ContextEncoder(cfg), ContextDecoder(20, cfg, heads=2).eval()
+    frames = torch.randint(0, 256, (2, 64, 64, 3), dtype=torch.uint8)
+    feat = torch.randn(2, 3, 20)
+    maps = enc(frames)
+    x = dec.linear(feat.reshape(6, 20)).reshape(6, 32, 4, 4)
+    ctx = [maps[2], maps[1]]
+    for i, up in enumerate(dec.ups):
+        x = up(x)
+        if i < 2:
+            x = _plain_cross_attention(dec.cross[i], x, ctx[i], 3)
+    ref = dec.out(x).permute(0, 2, 3, 1).reshape(2, 3, 64, 64, 3)
+    torch.testing.assert_close(dec(feat, maps), ref, atol=1e-5, rtol=0)
+
+
+def test_sample_frames_and_the_decoded_mean():
+    gen = torch.Generator().manual_seed(0)
+    assert sample_frames(4, 10, 1.0, gen, "cpu") is None
+    idx = sample_frames(4, 10, 0.25, gen, "cpu")
+    assert idx.shape == (4, math.ceil(2.5))
+    assert all(len(set(row.tolist())) == 3 and row.tolist() == sorted(row.tolist())
+               for row in idx)
+    with pytest.raises(ValueError):
+        sample_frames(4, 10, 0.0, gen, "cpu")
+    pixels = torch.randint(0, 256, (4, 10, 64, 64, 3), dtype=torch.uint8)
+    mean = torch.zeros(4, 10, 64, 64, 3)
+    picked = image_nll(select_frames(mean, idx), select_frames(pixels, idx))
+    by_hand = torch.stack([image_nll(mean[b, idx[b]], pixels[b, idx[b]]) for b in range(4)])
+    torch.testing.assert_close(picked, by_hand.mean())
+    # over many draws the estimate is unbiased for the mean over all frames
+    full = image_nll(mean, pixels)
+    draws = torch.stack([image_nll(select_frames(mean, i), select_frames(pixels, i))
+                         for i in (sample_frames(4, 10, 0.25, gen, "cpu") for _ in range(400))])
+    assert abs(float(draws.mean() - full)) < 0.01 * float(full)
+
+
+def test_latent_sampling_draws_each_class_with_its_probability():
+    torch.manual_seed(0)
+    rssm = RSSM(RSSMConfig(deter=8, hidden=8, stoch=1, classes=4), 4, 0)
+    probs = torch.tensor([0.1, 0.2, 0.3, 0.4])
+    logits = probs.log().expand(20000, 1, 4)
+    counts = rssm._sample(logits).reshape(20000, 4).sum(0) / 20000
+    torch.testing.assert_close(counts, probs, atol=0.015, rtol=0)
+    one = rssm._sample(torch.tensor([[[0.0, -1e9, -1e9, -1e9]]]))
+    assert one.tolist() == [[1.0, 0.0, 0.0, 0.0]]
+
+
+def test_fused_adam_takes_the_plain_adam_step():
+    torch.manual_seed(0)
+    a, b = torch.nn.Linear(6, 3), torch.nn.Linear(6, 3)
+    b.load_state_dict(a.state_dict())
+    opt_a, opt_b = adam(a.parameters(), 1e-2, fused=True), adam(b.parameters(), 1e-2, fused=False)
+    for _ in range(5):
+        x = torch.randn(8, 6)
+        for m, opt in ((a, opt_a), (b, opt_b)):
+            opt.zero_grad()
+            m(x).square().mean().backward()
+            opt.step()
+    torch.testing.assert_close(a.weight, b.weight, atol=1e-6, rtol=0)
