@@ -56,6 +56,8 @@ class Variant:
             pre-trained feature is the ASDM's observation input as is).
         needs_atomic: the environment must emit atomic-action observations.
         env_kwargs: keyword arguments for ``gym.make`` (e.g. the global-flow extractor mode).
+        weights: the shipped pre-trained weights made for this variant (a name for
+            ``drp_models.load_pretrained``), used when no other weights are given.
     """
 
     name: str
@@ -67,6 +69,7 @@ class Variant:
     adapter: str = "adapter"
     needs_atomic: bool = True
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    weights: str | None = "drp-small-sim"
 
     @property
     def uses_dae(self) -> bool:

@@ -1,34 +1,27 @@
-"""Does fine-tuning learn? The small preset on DRP/Reach-v0 for several seeds vs a random policy.
+"""Does fine-tuning learn, and does pre-training help? Variants at one budget vs a random policy.
 
-Each seed is one ``drp finetune`` run (a subprocess, so seeds can run in parallel with
-``--jobs``); its final evaluation (actor mode, ``--eval-episodes`` episodes) is compared with a
-uniform random policy evaluated on the same episodes (same env, same episode seeds and
-lengths). The score is the success rate on Meta-World (mean return on DMCR); the mean return is
-printed too, as it moves long before the success rate does.
+Every (task, variant, seed) is one ``drp finetune`` run (a subprocess; ``--jobs`` of them in
+parallel, one torch thread each by default) with the same budget, the same episode length and
+the same evaluation episodes: the final evaluation of seed s uses the episode seeds
+1_000_000 + s .. (``Finetuner.evaluate``), and a uniform random policy is scored on exactly
+those episodes. The score is the success rate on Meta-World (an episode succeeds if any step
+does) and the mean return on DMCR; both are printed.
 
-Why DRP/Reach-v0: it has a dense reward (Meta-World's shaped reach reward, 0 to 10 a step), a
-single goal position per episode and no object to manipulate, the cheapest task on which a
-pixel-based Dreamer can show progress. (A DMC task was tried: on DRP/CheetahRun-v0 the
-extrinsic reward of early policies is about 0.01-0.02 a step, several times smaller than the
-weighted intrinsic bonus, and 400 updates left the return at the random policy's level.)
+Output (``--logdir``, default runs/learning): one run folder per (task, variant, seed),
+``results.json`` (every number below), ``results.md`` (the tables) and ``<task>.png`` (the
+evaluation curves: mean over seeds with a min-max band per variant, the random policy as a
+dashed line). A run folder that already holds a finished run of the same settings is reused
+(``drp finetune`` resumes it and has nothing left to do), so an interrupted benchmark can be
+restarted with the same command.
 
-The default budget: 4000 env steps a seed (1000 random prefill steps instead of Table 5's 5000,
-the 100 warm-up updates of IPV, then one update every 5 steps, i.e. ~700 updates), 150-step
-episodes instead of 500, evaluations at 2000 and 4000 steps, three seeds as three parallel
-one-thread processes (two threads each are many times slower when processes share two cores).
-The intrinsic bonus is off by default (``--intrinsic-weight 0``): it is normalised to about 1
-a step, so at the paper's weight 1.0 it made up some 40% of the imagined reward after 2500 steps
-of an earlier run, where exploration pays off only over the paper's 1e5+ steps. Every other
-value is Table 5's. Updates dominate the cost (about 4-5 s each with three processes on two
-cores), so a run takes about an hour; on a loaded machine longer.
-
-Without ``--pretrained`` the ``scratch`` variant runs (no pre-trained model needed); with it,
-``drp`` (or ``--variant``).
+Pre-trained weights: each variant loads the shipped weights it is defined with
+(``agents.variants``: ``drp`` drp-small-sim, ``ipv`` ipv-small-sim, ...); ``--pretrained
+VARIANT=PATH`` replaces them.
 
 Run::
 
-    python benchmarks/learning.py                       # scratch, 3 seeds, default budget
-    python benchmarks/learning.py --pretrained drp-small-sim --variant drp --seeds 3 --jobs 3
+    python benchmarks/learning.py --variants drp,scratch,ipv --tasks DRP/Reach-v0 --seeds 3
+    python benchmarks/learning.py --variants all --tasks DRP/Reach-v0 --seeds 3
 """
 
 from __future__ import annotations
@@ -36,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shlex
 import subprocess
 import sys
@@ -51,28 +45,35 @@ import numpy as np  # noqa: E402
 
 
 def task_name(env_id: str) -> str:
-    return env_id.split("/")[-1].rsplit("-v", 1)[0].lower()
+    return env_id.split("/")[-1].rsplit("-v", 1)[0]
 
 
-def finetune_command(args: argparse.Namespace, seed: int, logdir: Path) -> list[str]:
-    """The ``drp finetune`` command line of one seed."""
-    cmd = [sys.executable, "-m", "agents.cli", "finetune", "--env", args.env,
-           "--variant", args.variant, "--steps", str(args.steps), "--seed", str(seed),
-           "--logdir", str(logdir), "--preset", "small", "--eval-episodes",
-           str(args.eval_episodes), "--quiet"]
-    if args.pretrained:
-        cmd += ["--pretrained", args.pretrained]
-    overrides = {
-        "prefill": args.prefill,
-        "intrinsic_weight": args.intrinsic_weight,
-        "eval_every": args.eval_every,
-        "eval_episodes": args.eval_episodes,
-        "checkpoint_every": args.steps,
-        "log_every": 500,
-        "eval_video": False,
-    }
-    if args.episode_steps:
-        overrides.update(episode_steps=args.episode_steps, eval_episode_steps=args.episode_steps)
+def run_dir(args: argparse.Namespace, task: str, variant: str, seed: int) -> Path:
+    return Path(args.logdir) / task_name(task) / f"{variant}-seed{seed}"
+
+
+def weights_for(args: argparse.Namespace, variant: str) -> str | None:
+    from agents.variants import get_variant
+
+    v = get_variant(variant)
+    if not v.pretrained:
+        return None
+    return args.pretrained.get(variant, v.weights)
+
+
+def finetune_command(args: argparse.Namespace, task: str, variant: str, seed: int) -> list[str]:
+    """The ``drp finetune`` command line of one run."""
+    cmd = [sys.executable, "-m", "agents.cli", "finetune", "--env", task, "--variant", variant,
+           "--steps", str(args.steps), "--seed", str(seed),
+           "--logdir", str(run_dir(args, task, variant, seed)), "--preset", args.preset,
+           "--eval-episodes", str(args.eval_episodes), "--quiet"]
+    weights = weights_for(args, variant)
+    if weights:
+        cmd += ["--pretrained", weights]
+    overrides = {"prefill": args.prefill, "eval_every": args.eval_every,
+                 "eval_episodes": args.eval_episodes, "checkpoint_every": args.steps,
+                 "log_every": 500, "eval_video": False,
+                 "episode_steps": args.episode_steps, "eval_episode_steps": args.episode_steps}
     for key, value in overrides.items():
         cmd += ["--set", f"{key}={value}"]
     for pair in args.set or []:
@@ -80,103 +81,207 @@ def finetune_command(args: argparse.Namespace, seed: int, logdir: Path) -> list[
     return cmd
 
 
-def run_seed(args: argparse.Namespace, seed: int) -> dict:
-    """Fine-tune one seed in a subprocess; returns its evaluation result and wall time."""
-    logdir = Path(args.logdir) / f"{args.variant}-{task_name(args.env)}-seed{seed}"
+def run_one(args: argparse.Namespace, task: str, variant: str, seed: int) -> dict:
+    """One fine-tuning run in a subprocess; its final evaluation and wall time."""
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MUJOCO_GL="egl",
                PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    cmd = finetune_command(args, task, variant, seed)
     start = time.time()
+    key = {"task": task, "variant": variant, "seed": seed}
     try:
-        proc = subprocess.run(finetune_command(args, seed, logdir), cwd=ROOT, env=env,
-                              capture_output=True, text=True, timeout=args.seed_timeout)
+        proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
+                              timeout=args.run_timeout)
     except subprocess.TimeoutExpired:
-        return {"seed": seed, "error": f"timed out after {args.seed_timeout} s"}
+        return {**key, "error": f"timed out after {args.run_timeout} s"}
     wall = time.time() - start
     if proc.returncode != 0:
-        return {"seed": seed, "error": f"exit {proc.returncode}: {proc.stderr[-2000:]}"}
+        return {**key, "error": f"exit {proc.returncode}: {proc.stderr.strip()[-1500:]}"}
     lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
     result = json.loads(lines[-1])
-    return {"seed": seed, "wall_s": wall, "logdir": str(logdir), **result}
+    config = json.loads((run_dir(args, task, variant, seed) / "config.json").read_text())
+    done = re.search(r"after (\d+) steps \((\d+) updates\)", proc.stdout)
+    env_steps, updates = (int(done.group(1)), int(done.group(2))) if done else (None, None)
+    print(f"  done: {task} {variant} seed {seed}: score {result['score']:.3f}, return "
+          f"{np.mean(result['returns']):.1f} ({wall:.0f} s)", flush=True)
+    return {**key, **result, "wall_s": wall, "updates": updates, "env_steps": env_steps,
+            "config": config.get("finetune", {})}
 
 
-def random_baseline(args: argparse.Namespace, seed: int) -> dict:
-    """A uniform random policy on the episodes the run's final evaluation uses."""
+def random_baseline(args: argparse.Namespace, task: str, seed: int) -> dict:
+    """A uniform random policy on the episodes the final evaluation of ``seed`` uses."""
     import drp_envs  # noqa: F401
     from agents.evaluation import random_policy, run_episodes
     from agents.finetuner import make_env
 
-    env = make_env(args.env, max_episode_steps=args.episode_steps or None)
+    env = make_env(task, max_episode_steps=args.episode_steps)
     try:
-        # Finetuner.evaluate() starts its episodes at seed + 1_000_000 by default.
         return run_episodes(env, random_policy(env.action_space, seed), args.eval_episodes,
                             seed=seed + 1_000_000)
     finally:
         env.close()
 
 
-def _summary(values: list[float]) -> str:
+def _mean_std(values: list[float]) -> str:
     arr = np.asarray(values, float)
-    return f"{arr.mean():.3f} +- {arr.std():.3f}"
+    return f"{arr.mean():.3f} +- {arr.std():.3f}" if len(arr) else "-"
+
+
+def summarize(task: str, runs: list[dict], randoms: dict[int, dict]) -> tuple[str, dict]:
+    """The markdown table of one task and its numbers."""
+    metaworld = any(r.get("success_rate") is not None for r in runs)
+    numbers: dict[str, dict] = {}
+    header = ("| variant | per-seed return | mean return | "
+              + ("per-seed success | success rate | " if metaworld else "")
+              + "env steps | updates | wall min / run |")
+    rows = [header, "|" + "---|" * (header.count("|") - 1)]
+    groups: dict[str, list[dict]] = {}
+    for r in runs:
+        groups.setdefault(r["variant"], []).append(r)
+    for variant, rs in list(groups.items()) + [("random policy", None)]:
+        if rs is None:
+            rs = [{"seed": s, **randoms[s]} for s in sorted(randoms)]
+        rs = sorted(rs, key=lambda r: r["seed"])
+        rets = [float(np.mean(r["returns"])) for r in rs]
+        entry = {"seeds": [r["seed"] for r in rs], "returns": rets,
+                 "mean_return": float(np.mean(rets)), "std_return": float(np.std(rets))}
+        cells = [variant, " / ".join(f"{x:.1f}" for x in rets),
+                 f"{np.mean(rets):.1f} +- {np.std(rets):.1f}"]
+        if metaworld:
+            succ = [float(r.get("success_rate") or 0.0) for r in rs]
+            entry.update(successes=succ, mean_success=float(np.mean(succ)))
+            cells += [" / ".join(f"{x:.1f}" for x in succ), f"{np.mean(succ):.2f}"]
+        if variant == "random policy":
+            cells += ["-", "-", "-"]
+        else:
+            walls = [r["wall_s"] for r in rs]
+            cells += [str(rs[0]["env_steps"]), str(int(rs[0]["updates"] or 0)),
+                      f"{np.mean(walls) / 60:.1f}"]
+            entry.update(wall_s=walls, updates=rs[0]["updates"])
+        rows.append("| " + " | ".join(cells) + " |")
+        numbers[variant] = entry
+    return "\n".join(rows), numbers
+
+
+def plot_task(args: argparse.Namespace, task: str, variants: list[str], seeds: list[int],
+              randoms: dict[int, dict], out: Path) -> Path:
+    """Evaluation curves of one task: mean over seeds, min-max band, random policy dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from agents.plotting import aggregate, run_curve
+
+    metaworld = any(r.get("success_rate") is not None for r in randoms.values())
+    panels = [("eval/return", "mean evaluation return")]
+    if metaworld:
+        panels.append(("eval/success_rate", "evaluation success rate"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.2 * len(panels), 4.0), dpi=120,
+                             squeeze=False)
+    for ax, (metric, label) in zip(axes[0], panels, strict=True):
+        for variant in variants:
+            curves = [run_curve(run_dir(args, task, variant, s), metric) for s in seeds]
+            curves = [c for c in curves if len(c[0])]
+            if not curves:
+                continue
+            stats = aggregate(curves)
+            (line,) = ax.plot(stats["x"], stats["mean"], marker="o", ms=3,
+                              label=f"{variant} ({len(curves)} seeds)")
+            if len(curves) > 1:
+                ax.fill_between(stats["x"], stats["min"], stats["max"], alpha=0.18,
+                                color=line.get_color(), lw=0)
+        key = "success_rate" if metric.endswith("success_rate") else "returns"
+        values = [np.mean(r[key]) if key == "returns" else (r[key] or 0.0)
+                  for r in randoms.values()]
+        ax.axhline(float(np.mean(values)), color="gray", ls="--", label="random policy")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    fig.suptitle(f"{task}: {args.steps} env steps, {args.episode_steps}-step episodes")
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
+    from agents.variants import VARIANTS
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--env", default="DRP/Reach-v0")
-    parser.add_argument("--variant", default=None,
-                        help="default: drp with --pretrained, scratch without")
-    parser.add_argument("--pretrained", default=None, help="pre-trained folder or shipped name")
-    parser.add_argument("--steps", type=int, default=4000, help="env steps per seed")
+    parser.add_argument("--variants", default="drp,scratch",
+                        help=f"comma-separated, or 'all' ({', '.join(VARIANTS)})")
+    parser.add_argument("--tasks", default="DRP/Reach-v0", help="comma-separated env ids")
     parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1")
-    parser.add_argument("--jobs", type=int, default=3, help="seeds run in parallel processes")
+    parser.add_argument("--steps", type=int, default=4000, help="env steps per run")
+    parser.add_argument("--preset", default="small")
+    parser.add_argument("--jobs", type=int, default=2, help="runs in parallel processes")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
     parser.add_argument("--prefill", type=int, default=1000, help="random steps first")
-    parser.add_argument("--episode-steps", type=int, default=150,
-                        help="episode length (0: the environment's own)")
-    parser.add_argument("--intrinsic-weight", type=float, default=0.0,
-                        help="lambda of the video-based bonus (the paper: 1.0 Meta-World, 0.1 "
-                             "DMCR, for 1e5+ steps; see the module docstring)")
-    parser.add_argument("--eval-every", type=int, default=2000, help="env steps between evals")
+    parser.add_argument("--episode-steps", type=int, default=150, help="episode length")
+    parser.add_argument("--eval-every", type=int, default=1000, help="env steps between evals")
     parser.add_argument("--eval-episodes", type=int, default=10)
-    parser.add_argument("--logdir", default="runs/learning")
-    parser.add_argument("--seed-timeout", type=float, default=None,
-                        help="give up on a seed after this many seconds")
+    parser.add_argument("--pretrained", action="append", default=[], metavar="VARIANT=PATH",
+                        help="weights for a variant instead of its shipped ones (repeatable)")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
-                        help="extra FinetuneConfig override (repeatable)")
+                        help="FinetuneConfig override for every run (repeatable)")
+    parser.add_argument("--logdir", default="runs/learning")
+    parser.add_argument("--run-timeout", type=float, default=None,
+                        help="give up on a run after this many seconds")
     args = parser.parse_args(argv)
-    if args.variant is None:
-        args.variant = "drp" if args.pretrained else "scratch"
-    if args.seeds < 1 or args.jobs < 1:
-        parser.error("--seeds and --jobs must be >= 1")
-    command = "python " + shlex.join([sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
-    print(f"{args.env}, variant {args.variant}, {args.steps} steps x {args.seeds} seeds, "
-          f"{args.jobs} parallel job(s) x {args.threads} thread(s)")
-    print("one seed: " + shlex.join(finetune_command(args, 0, Path(args.logdir) / "...")))
+    variants = list(VARIANTS) if args.variants == "all" else [
+        v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown variants {unknown}; valid: {', '.join(VARIANTS)}")
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    try:
+        args.pretrained = dict(p.split("=", 1) for p in args.pretrained)
+    except ValueError:
+        parser.error("--pretrained takes VARIANT=PATH")
+    if args.seeds < 1 or args.jobs < 1 or args.steps < 1:
+        parser.error("--seeds, --jobs and --steps must be >= 1")
+    seeds = list(range(args.seeds))
+    command = "python " + shlex.join(["benchmarks/learning.py",
+                                      *(argv if argv is not None else sys.argv[1:])])
+    jobs = [(t, v, s) for t in tasks for v in variants for s in seeds]
+    print(f"{len(jobs)} runs: {tasks} x {variants} x seeds {seeds}; {args.steps} env steps "
+          f"each, {args.jobs} parallel job(s) x {args.threads} thread(s)", flush=True)
+    print("one run: " + shlex.join(finetune_command(args, *jobs[0])), flush=True)
     start = time.time()
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        runs = list(pool.map(lambda s: run_seed(args, s), range(args.seeds)))
+        runs = list(pool.map(lambda j: run_one(args, *j), jobs))
     total = time.time() - start
-    for run in runs:
-        if "error" in run:
-            print(f"seed {run['seed']} failed: {run['error']}")
-    runs = [run for run in runs if "error" not in run]
-    if not runs:
-        print("every seed failed")
-        return 1
-    randoms = [random_baseline(args, run["seed"]) for run in runs]
-    print(f"{'seed':>4s} {'score':>8s} {'return':>9s} {'random score':>13s} "
-          f"{'random return':>14s} {'wall s':>8s}")
-    for run, rnd in zip(runs, randoms, strict=True):
-        print(f"{run['seed']:4d} {run['score']:8.3f} {np.mean(run['returns']):9.2f} "
-              f"{rnd['score']:13.3f} {np.mean(rnd['returns']):14.2f} {run['wall_s']:8.0f}")
-    print(f"trained score  {_summary([r['score'] for r in runs])}   "
-          f"return {_summary([np.mean(r['returns']) for r in runs])}")
-    print(f"random score   {_summary([r['score'] for r in randoms])}   "
-          f"return {_summary([np.mean(r['returns']) for r in randoms])}")
-    print(f"total wall time {total:.0f} s for {args.seeds} seeds ({args.jobs} job(s) x "
-          f"{args.threads} thread(s))")
-    print(f"curves: drp plot {args.logdir} --out {args.logdir}/curves.png")
+    failed = [r for r in runs if "error" in r]
+    for r in failed:
+        print(f"FAILED {r['task']} {r['variant']} seed {r['seed']}: {r['error']}")
+    runs = [r for r in runs if "error" not in r]
+    out_dir = Path(args.logdir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report = [f"Command: `{command}`", "",
+              f"{args.steps} env steps per run ({args.prefill} random prefill), "
+              f"{args.episode_steps}-step episodes, final evaluation on {args.eval_episodes} "
+              f"episodes (the same episode seeds for every variant and the random policy), "
+              f"{args.jobs} parallel run(s) x {args.threads} torch thread(s); total wall time "
+              f"{total / 60:.0f} min.", ""]
+    numbers: dict[str, dict] = {}
+    for task in tasks:
+        task_runs = [r for r in runs if r["task"] == task]
+        if not task_runs:
+            continue
+        randoms = {s: random_baseline(args, task, s) for s in sorted({r["seed"]
+                                                                        for r in task_runs})}
+        table, numbers[task] = summarize(task, task_runs, randoms)
+        png = plot_task(args, task, variants, seeds, randoms, out_dir / f"{task_name(task)}.png")
+        report += [f"### {task}", "", table, "", f"Curves: `{png}`", ""]
+        print(f"\n{task}\n{table}\ncurves: {png}", flush=True)
+    (out_dir / "results.md").write_text("\n".join(report) + "\n")
+    (out_dir / "results.json").write_text(json.dumps(
+        {"command": command, "total_wall_s": total, "numbers": numbers, "runs": runs},
+        indent=1) + "\n")
+    print(f"\ntotal wall time {total / 60:.1f} min; tables: {out_dir / 'results.md'}")
     print(f"command: {command}")
-    return 0 if len(runs) == args.seeds else 1
+    return 0 if not failed else 1
 
 
 if __name__ == "__main__":
