@@ -82,11 +82,10 @@ def test_gymnasium_and_sb3_checkers_pass(env_id):
 
 @pytest.mark.parametrize("env_id", ["DRP/WalkerRun-v0", "DRP/DrawerOpen-v0"])
 def test_async_vector_env_steps(env_id):
-    # "spawn": a forked worker inherits the parent's EGL state and hangs at its first render.
     envs = gym.make_vec(
         env_id, num_envs=2, vectorization_mode="async", vector_kwargs={"context": "spawn"},
         image_size=32,
-    )
+    )  # (the default context, fork, is tested in test_env_conventions.py)
     try:
         obs, _ = envs.reset(seed=0)
         assert obs["pixels"].shape == (2, 32, 32, 3)

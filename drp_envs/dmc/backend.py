@@ -194,12 +194,10 @@ class FrameRenderer:
         self._depth = np.empty((size, size), np.float32)
         self._fg_geoms = {int(g) for g in foreground_geoms}
         self._fg_sites = {int(s) for s in foreground_sites}
-        with physics.contexts.gl.make_current() as ctx:
-            ctx.call(
-                mujoco.mjr_setBuffer,
-                mujoco.mjtFramebuffer.mjFB_OFFSCREEN,
-                physics.contexts.mujoco.ptr,
-            )
+        # The GL context is made at the first render, in the process that renders: a vector
+        # env's parent builds an env only to read its spaces, and a GL context it held would
+        # hang the workers it forks.
+        self._buffer_set = False
 
     def _draw(self, rgb: bool, depth: bool, segment: bool) -> None:
         context = self.physics.contexts.mujoco.ptr
@@ -236,6 +234,13 @@ class FrameRenderer:
             self.scene,
         )
         with physics.contexts.gl.make_current() as ctx:
+            if not self._buffer_set:
+                ctx.call(
+                    mujoco.mjr_setBuffer,
+                    mujoco.mjtFramebuffer.mjFB_OFFSCREEN,
+                    physics.contexts.mujoco.ptr,
+                )
+                self._buffer_set = True
             ctx.call(self._draw, rgb, depth, segment)
 
     def _segment_ids(self) -> np.ndarray:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
-from drp_envs.base import DRPEnv
+from drp_envs.base import DRPEnv, check_render_mode
 from drp_envs.dmc.backend import DEFAULT_ACTION_REPEAT, SIM_STEPS_PER_EPISODE, DMCBackend
 
 
@@ -55,6 +55,8 @@ class DMCRemasteredEnv(DRPEnv):
         atomic_mode: str = "local",
         atomic_source: str = "estimated",
     ) -> None:
+        check_render_mode(render_mode)  # before building anything
+        kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         backend = DMCBackend(
             domain,
             task,
@@ -75,3 +77,4 @@ class DMCRemasteredEnv(DRPEnv):
             atomic_mode=atomic_mode,
             atomic_source=atomic_source,
         )
+        self._init_kwargs = kwargs

@@ -95,15 +95,11 @@ class _CameraRenderer:
 
         self.model = model
         self.size = image_size
-        self._gl = mujoco.GLContext(image_size, image_size)
-        self._gl.make_current()
-        global _exit_hook_registered
-        if not _exit_hook_registered:
-            atexit.register(_close_open_renderers)
-            _exit_hook_registered = True
-        _open_renderers.add(self)
-        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+        # GL and render contexts are made at the first draw, in the process that draws (see
+        # _ensure_context).
+        self._gl: Any = None
+        self._context: mujoco.MjrContext | None = None
+        self._closed = False
         self._scene = mujoco.MjvScene(model, maxgeom=max(1000, 2 * model.ngeom))
         self._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self._camera = mujoco.MjvCamera()
@@ -118,7 +114,26 @@ class _CameraRenderer:
         self._near = model.vis.map.znear * extent
         self._far = model.vis.map.zfar * extent
 
+    def _ensure_context(self) -> None:
+        """Make the GL and MuJoCo render contexts on first use. A vector env's parent builds
+        an env only to read its spaces; a GL context made there would hang the workers it
+        forks, so none is made before something is drawn."""
+        if self._gl is not None:
+            return
+        if self._closed:
+            raise RuntimeError("the Meta-World renderer is closed")
+        global _exit_hook_registered
+        self._gl = mujoco.GLContext(self.size, self.size)
+        self._gl.make_current()
+        if not _exit_hook_registered:
+            atexit.register(_close_open_renderers)
+            _exit_hook_registered = True
+        _open_renderers.add(self)
+        self._context = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+
     def _draw(self, data: mujoco.MjData, option: mujoco.MjvOption) -> None:
+        self._ensure_context()
         self._gl.make_current()
         mujoco.mjv_updateScene(
             self.model, data, option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL, self._scene
@@ -174,11 +189,13 @@ class _CameraRenderer:
         return geoms, bodies.astype(np.int32), np.where(geoms >= 0, depth, np.float32(np.inf))
 
     def close(self) -> None:
+        self._closed = True
         if self._gl is not None:
             self._gl.make_current()
             self._context.free()
             self._gl.free()
             self._gl = None
+            self._context = None
 
 
 class MetaWorldBackend:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from drp_envs.base import DRPEnv
+from drp_envs.base import DRPEnv, check_render_mode
 from drp_envs.metaworld.backend import MetaWorldBackend
 
 
@@ -49,8 +49,8 @@ class MetaWorldEnv(DRPEnv):
         atomic_mode: str = "local",
         atomic_source: str = "estimated",
     ) -> None:
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        check_render_mode(render_mode)  # before building anything
+        kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         backend = MetaWorldBackend(task, image_size=image_size, camera=camera)
         try:
             super().__init__(
@@ -66,3 +66,4 @@ class MetaWorldEnv(DRPEnv):
             backend.close()
             raise
         self.task = task
+        self._init_kwargs = kwargs
