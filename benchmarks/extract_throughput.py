@@ -38,6 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--patch-size", type=int, default=16)
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--mode", choices=("local", "global"), default="local")
+    parser.add_argument("--clip-tracking", choices=("bidirectional", "online"),
+                        default=AtomicConfig().clip_tracking,
+                        help="how points are tracked through each video (see AtomicConfig)")
     parser.add_argument("--batch-size", type=int, default=16, help="sampler batch size")
     parser.add_argument("--keep", action="store_true", help="keep the rendered videos and cache")
     args = parser.parse_args(argv)
@@ -65,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         patch_size=args.patch_size,
         image_size=args.image_size,
         mode=args.mode,
+        clip_tracking=args.clip_tracking,
     )
     start = time.perf_counter()
     report = extract_corpus(records, work / "cache", config=config, min_frames=2, progress=False)
@@ -74,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{seconds:.2f} s = {len(report.ok) / seconds:.2f} videos/s, "
         f"{report.num_frames / seconds:.0f} frames/s "
         f"({len(report.skipped)} unreadable, config K={config.num_points} P={config.patch_size} "
-        f"S={config.image_size} {config.mode})"
+        f"S={config.image_size} {config.mode}, {config.clip_tracking} tracking)"
     )
     seq_len = min(25, max(_lengths(work / "cache")))
     sampler = ClipSampler(work / "cache", seq_len=seq_len)
