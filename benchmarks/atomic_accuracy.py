@@ -27,6 +27,11 @@ by it): an upper bound, not an estimate. ``clip`` re-extracts the rendered frame
 ``drp extract`` does a video (bidirectional tracking through clips of 60 frames, motion
 foreground; ``clip+fg``: with the simulator's masks), judged by the same ground truth.
 
+With ``--flow-study`` it also measures dense flow alone against the exact flow on the robot's
+pixels: DIS (the default settings, OpenCV's stock medium and fast presets) and Farneback, on the
+64 x 64 frames and on the same states rendered at 128 and 256 (flow averaged back to 64 x 64),
+each with and without the background blanked by the foreground masks.
+
 With ``--corpus DIR`` it also reports, over every 25-frame window (``--window``) of every video
 of a corpus, the share of slots that keep one point through the whole window, for ``drp
 extract``'s bidirectional tracking and for the step-by-step extractor. Run::
@@ -367,6 +372,129 @@ def corpus_persistence(
     } | {"videos": len(records), "frames": frames_seen}
 
 
+FLOW_SIZES = (64, 128, 256)
+
+
+def _dis(preset: str, refinement: int | None, stride: int | None) -> Callable:
+    import cv2
+
+    presets = {"medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST}
+    dis = cv2.DISOpticalFlow_create(presets[preset])
+    if refinement is not None:
+        dis.setVariationalRefinementIterations(refinement)
+    if stride is not None:
+        dis.setPatchStride(stride)
+    return lambda a, b: dis.calc(a, b, None)
+
+
+def _farneback(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 3, 9, 3, 5, 1.1, 0)
+
+
+FLOW_METHODS: dict[str, Callable[[], Callable]] = {
+    "DIS medium, refinement 0, stride 4 (default)": lambda: _dis("medium", 0, 4),
+    "DIS medium (stock)": lambda: _dis("medium", None, None),
+    "DIS fast (stock)": lambda: _dis("fast", None, None),
+    "Farneback": lambda: _farneback,
+}
+
+
+def _render_large(backend, size: int, cache: dict) -> np.ndarray:
+    """The current state rendered at ``size`` from the backend's camera, oriented as its frames
+    (a separate renderer without shadows or anti-aliasing, as the backends draw)."""
+    import mujoco
+
+    option = None
+    if hasattr(backend, "physics"):
+        physics = backend.physics
+        model, data, camera, flip = physics.model.ptr, physics.data.ptr, backend.camera_id, False
+    else:  # Meta-World: its own scene option (the moving geoms' group) and no reflection
+        model, data, camera, flip = backend.model, backend.data, backend._renderer.camera_id, True
+        option = backend._renderer._option
+    renderer = cache.get(size)
+    if renderer is None:
+        renderer = cache[size] = mujoco.Renderer(model, size, size)
+        if option is not None:
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+    renderer.update_scene(data, camera, scene_option=option)
+    image = renderer.render()
+    return np.ascontiguousarray(np.flipud(image) if flip else image)
+
+
+def flow_study(env_id: str, steps: int, seed: int, noise: float) -> list[tuple[str, dict]]:
+    """Dense flow alone against the exact flow, over the robot's pixels of o_{t-1}: each method
+    on the 64 x 64 frames and on frames rendered larger (flow averaged back to 64 x 64), with
+    and without the background blanked."""
+    import cv2
+
+    env = gym.make(env_id)
+    base, cache = env.unwrapped, {}
+    try:
+        sim = base.backend
+        act = _policy(env, seed, noise)
+        obs, info = env.reset(seed=seed)
+        frames = {64: [obs["pixels"]]}
+        for size in FLOW_SIZES[1:]:
+            frames[size] = [_render_large(sim, size, cache)]
+        masks, flows = [base.foreground.copy()], []
+        geometry, poses = sim.scene_geometry(), sim.body_poses()
+        for _ in range(steps):
+            obs, _, terminated, truncated, info = env.step(act(info))
+            next_poses = sim.body_poses()
+            flows.append(exact_flow(geometry, poses, next_poses, sim.camera_view()))
+            frames[64].append(obs["pixels"])
+            for size in FLOW_SIZES[1:]:
+                frames[size].append(_render_large(sim, size, cache))
+            masks.append(base.foreground.copy())
+            geometry, poses = sim.scene_geometry(), next_poses
+            if terminated or truncated:
+                break
+    finally:
+        for renderer in cache.values():
+            renderer.close()
+        env.close()
+    gray = {size: [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in fs] for size, fs in frames.items()}
+    zero = float(np.median(np.concatenate(
+        [np.linalg.norm(f, axis=-1)[m] for f, m in zip(flows, masks, strict=False)]
+    )))
+    rows = [("zero flow", {"epe": zero, "ratio": 1.0, "ms": 0.0})]
+    for name, make in FLOW_METHODS.items():
+        for size in FLOW_SIZES:
+            for blank in (False, True):
+                epe, ms = _score_flow(make(), gray[size], masks, flows, size, blank)
+                label = f"{name} at {size}" + (", background blanked" if blank else "")
+                rows.append((label, {"epe": epe, "ratio": epe / max(zero, 1e-9), "ms": ms}))
+    return rows
+
+
+def _score_flow(
+    method: Callable, gray: list, masks: list, flows: list, size: int, blank: bool
+) -> tuple[float, float]:
+    """Median end-point error over the robot's pixels and ms a pair of one flow method."""
+    import cv2
+
+    kernel = np.ones((3, 3), np.uint8)
+    errors, seconds = [], 0.0
+    for t, truth in enumerate(flows):
+        a, b = gray[t], gray[t + 1]
+        if blank:
+            keep = [
+                cv2.resize(cv2.dilate(m.astype(np.uint8), kernel), (size, size),
+                           interpolation=cv2.INTER_NEAREST)
+                for m in masks[t : t + 2]
+            ]
+            a, b = a * keep[0], b * keep[1]
+        begin = time.perf_counter()
+        flow = method(a, b)
+        seconds += time.perf_counter() - begin
+        if size != 64:
+            flow = cv2.resize(flow, (64, 64), interpolation=cv2.INTER_AREA) * (64 / size)
+        errors.append(np.linalg.norm(flow - truth, axis=-1)[masks[t]])
+    return float(np.median(np.concatenate(errors))), 1000 * seconds / len(flows)
+
+
 COLUMNS = (
     ("centre", "{centre:.2f}/{centre_zero:.2f}", 11),
     ("ratio", "{ratio:.2f}", 6),
@@ -391,6 +519,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="also: slot persistence of drp extract over this video corpus")
     parser.add_argument("--window", type=int, default=25, help="window length for --corpus")
     parser.add_argument("--limit", type=int, default=None, help="first N videos of --corpus")
+    parser.add_argument("--flow-study", nargs="*", default=None, metavar="ENV",
+                        help="also: flow methods alone, on 64 x 64 frames and on frames rendered "
+                             "larger, on these envs (no ENV: WalkerRun, DrawerOpen)")
     args = parser.parse_args(argv)
     unknown = [e for e in args.envs if e not in drp_envs.ENV_IDS]
     if unknown or args.steps < 2:
@@ -407,6 +538,15 @@ def main(argv: list[str] | None = None) -> int:
         f"persist: mean steps; {args.steps} steps from seed {args.seed}; {os.cpu_count()} CPUs)"
     )
     extra = []
+    if args.flow_study is not None:
+        study = args.flow_study or ["DRP/WalkerRun-v0", "DRP/DrawerOpen-v0"]
+        for env_id in study:
+            print(f"\n{env_id}: dense flow alone over the robot's pixels, {args.steps} steps "
+                  "(median end-point error px, ratio to zero flow, ms a pair)")
+            for label, row in flow_study(env_id, args.steps, args.seed, args.noise):
+                print(f"  {label:70s} {row['epe']:6.3f} {row['ratio']:6.2f} {row['ms']:7.2f}",
+                      flush=True)
+        extra += ["--flow-study", *study]
     if args.corpus:
         result = corpus_persistence(args.corpus, args.window, AtomicConfig(), args.seed,
                                     args.limit)
@@ -418,7 +558,7 @@ def main(argv: list[str] | None = None) -> int:
         ok = result["bidirectional"][0] >= 0.75
         print(f"{'PASS' if ok else 'FAIL'}  drp extract (bidirectional) >= 75%: "
               f"{result['bidirectional'][0]:.1%}")
-        extra = ["--corpus", args.corpus, "--window", str(args.window)]
+        extra += ["--corpus", args.corpus, "--window", str(args.window)]
         extra += ["--limit", str(args.limit)] if args.limit else []
     command = shlex.join(
         ["--envs", *args.envs, "--variants", *args.variants, "--steps", str(args.steps),

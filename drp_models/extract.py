@@ -1,8 +1,10 @@
 """The atomic-action cache of a video corpus (``drp extract``), built in resumable shards.
 
 Each video is read, squashed to ``image_size`` and passed WHOLE through
-:func:`drp_envs.atomic.extract_clip`, so keypoint tracking runs through the entire video; the
-clip sampler later cuts windows out of these per-video token streams.
+:func:`drp_envs.atomic.extract_clip`, so keypoint tracking runs through the entire video
+(forward and backward, each slot keeping its point until it is lost: ``clip_tracking`` of
+:class:`~drp_envs.atomic.AtomicConfig`); the clip sampler later cuts windows out of these
+per-video token streams.
 
 Layout of a cache folder::
 

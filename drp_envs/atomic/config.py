@@ -55,7 +55,8 @@ class AtomicConfig:
         feature_quality: None (default): new points are random foreground pixels. A number in
             (0, 1]: good features are tried first, i.e. foreground pixels whose Shi-Tomasi
             corner score is at least this fraction of the best in the mask (``qualityLevel`` of
-            ``cv2.goodFeaturesToTrack``; 0.01 is OpenCV's usual value); costs ~0.05 ms a step.
+            ``cv2.goodFeaturesToTrack``; 0.01 is OpenCV's usual value); costs a corner score a
+            step.
         tracker: how points move from frame to frame. ``"lk"``: pyramidal Lucas-Kanade,
             checked against the dense flow (``track_max_error``). ``"flow"``: each point moves by
             the dense flow at its position (interpolated over its foreground neighbours), with
@@ -88,14 +89,10 @@ class AtomicConfig:
         dis_preset: ``"ultrafast"``, ``"fast"`` or ``"medium"``: the preset of the default
             ``cv2.DISOpticalFlow`` (medium is the most accurate and, at 64 x 64, the fastest).
         dis_refinement: variational refinement iterations of the default DIS flow, replacing
-            the preset's own (5 for medium); 0 skips the refinement, which at 64 x 64 costs
-            40% of the flow's time.
+            the preset's own (5 for medium); 0 skips the refinement (a large share of the
+            flow's time at 64 x 64).
         dis_patch_stride: patch stride of the default DIS flow, replacing the preset's own (3
-            for medium). Measured on 300 random-action frames of each DMC task (photometric
-            error of the backward-warped next frame on the foreground, grey levels; time a
-            pair, one core): stock medium 20.4 / 12.1 / 7.7 at 0.27 ms; refinement 0 19.2 /
-            12.1 / 7.5 at 0.15 ms; refinement 0 and stride 4 19.7 / 12.6 / 7.5 at 0.10 ms
-            (walker / hopper / cheetah; zero flow scores 26.4 / 13.0 / 8.9).
+            for medium). docs/atomic.md has the measured trade-off of these two.
     """
 
     num_points: int = 16

@@ -83,8 +83,8 @@ class AtomicActionExtractor:
         tracker: point tracker (default: the one ``config.tracker`` names); unused in global
             mode.
         opencv_threads: if not None, ``cv2.setNumThreads(opencv_threads)`` (process-wide). The
-            default 1: on 64 x 64 frames OpenCV's thread pool only adds hand-off cost (about
-            0.1 ms a DMC step here), and RL runs parallelize over environments instead.
+            default 1: on 64 x 64 frames OpenCV's thread pool only adds hand-off cost, and RL
+            runs parallelize over environments instead.
 
     Example::
 

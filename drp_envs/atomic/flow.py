@@ -26,12 +26,12 @@ class FlowEstimator(Protocol):
 
 
 class DISFlow:
-    """OpenCV's Dense Inverse Search flow on grayscale (~0.1 ms a pair at 64 x 64, one core).
+    """OpenCV's Dense Inverse Search flow on grayscale.
 
     Args:
         preset: ``"ultrafast"``, ``"fast"`` or ``"medium"``.
         refinement: variational refinement iterations replacing the preset's own; None keeps
-            the preset's (5 for medium, about 0.1 ms more a pair at 64 x 64).
+            the preset's (5 for medium).
         patch_stride: patch stride replacing the preset's own (3 for medium); None keeps it.
     """
 

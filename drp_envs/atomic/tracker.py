@@ -13,11 +13,9 @@ foreground. :class:`FlowTracker` moves points by the dense flow alone.
 Sampling: random foreground pixels (a seeded draw), or with ``feature_quality`` set the good
 features first (a high Shi-Tomasi corner score, the criterion of ``cv2.goodFeaturesToTrack``),
 each at least ``min_distance`` from the other points, then at any distance if the foreground is
-too small for that. Random pixels are the default: on 300 random-action 64 x 64 walker-run
-frames, points started on good features were tracked no longer than random ones (2.6 against 2.8
-steps on average) and finding them cost 0.04-0.06 ms a step (a flow patch of P = 16 covers a
-quarter of the frame, so where in a limb its point sits matters little); the paper, too, samples
-its points inside the mask.
+too small for that. Random pixels are the default (docs/atomic.md says why: points started on
+good features lived no longer, and a flow patch of P = 16 covers a quarter of the frame, so where
+in a limb its point sits matters little); the paper, too, samples its points inside the mask.
 An empty foreground gives no points: the slots stay masked (atomic_mask 0) rather than falling
 back to the background, whose motion is not the agent's.
 """
