@@ -83,7 +83,9 @@ class Adapter(nn.Module):
 
 
 class MLPProjection(nn.Module):
-    """The "MLP Projection" ablation (Section 11.2): Linear -> LayerNorm -> ELU -> Linear."""
+    """The "MLP Projection" ablation (Section 11.2): Linear -> LayerNorm -> ELU -> Linear, then
+    the same output LayerNorm + ELU as the Adapter, so the two differ only in what lies before
+    their output normalisation."""
 
     def __init__(self, in_dim: int, out_dim: int, hidden: int | None = None) -> None:
         super().__init__()
@@ -92,9 +94,10 @@ class MLPProjection(nn.Module):
         self.net = nn.Sequential(
             nn.Linear(in_dim, hidden), nn.LayerNorm(hidden), nn.ELU(), nn.Linear(hidden, out_dim)
         )
+        self.out_norm = nn.LayerNorm(out_dim)
 
     def forward(self, feat: Tensor) -> Tensor:
         """``feat`` [..., in_dim] -> [..., out_dim]."""
         if feat.shape[-1] != self.in_dim:
             raise ValueError(f"MLPProjection expects [..., {self.in_dim}], got {tuple(feat.shape)}")
-        return self.net(feat)
+        return F.elu(self.out_norm(self.net(feat)))

@@ -241,11 +241,22 @@ class Finetuner:
             model, source = None, None
             if v.pretrained:
                 if pretrained is None:
+                    pretrained = v.weights  # the shipped weights made for the variant
+                if pretrained is None:
                     raise ValueError(
                         f"variant {v.name!r} needs a pre-trained DRP model (pretrained=PATH or a "
                         f"shipped name); variant 'scratch' trains without one"
                     )
                 model, source = load_pretrained_for(v, pretrained, device), str(pretrained)
+            elif v.random_init:  # no-pre: the DRP stack of the model preset, random weights
+                from drp_models.config import get_preset, preset_names
+                from drp_models.model import DRPModel
+
+                torch.manual_seed(0 if seed is None else seed)
+                model = DRPModel(get_preset(preset if preset in preset_names() else "small"))
+                if pretrained is not None:
+                    warnings.warn(f"variant {v.name!r} starts from random weights; ignoring "
+                                  f"{pretrained}", stacklevel=2)
             elif pretrained is not None:
                 warnings.warn(f"variant {v.name!r} uses no pre-trained model; ignoring "
                               f"{pretrained}", stacklevel=2)
@@ -533,7 +544,8 @@ def load_pretrained_for(variant: Variant, pretrained: str | Path,
     except ValueError as err:
         raise ValueError(f"{pretrained} is not a usable DRP pre-trained checkpoint: {err}"
                          ) from err
-    check_pretrained_config(variant, model_config, str(pretrained))
+    schedule = ((meta.get("extra") or {}).get("pretrain") or {}).get("schedule")
+    check_pretrained_config(variant, model_config, str(pretrained), schedule)
     try:
         return load_pretrained(pretrained, component="all", device=device or default_device())
     except (FileNotFoundError, OSError, RuntimeError) as err:

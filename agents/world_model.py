@@ -10,7 +10,7 @@ Stack, bottom up (variant ``drp``):
   recompose the local motions for the downstream agent;
 - the Action-Specific Dynamics Model (ASDM): an RSSM over the real actions whose observation
   input is Adapter(z_t) (DMCR: concatenated with the pre-trained image embedding), a decoder
-  p(o_t | s_t, c) with the IPV context (agents/context.py) and a reward head p(r_t | s_t);
+  p(o_t | s_t, c) with the IPV context (drp_models/context.py) and a reward head p(r_t | s_t);
   trained with L_action (Eq. 9) at ``model_lr``.
 
 Choices (documented deviations / details the paper leaves open):
@@ -37,9 +37,9 @@ from torch import Tensor, nn
 from agents.adapter import Adapter, MLPProjection
 from agents.aggregation import BlockWindows, episode_blocks, sequence_blocks, steps_since_first
 from agents.config import FinetuneConfig
-from agents.context import ContextDecoder, ContextEncoder
 from agents.variants import ATOMIC_KEYS, Variant
 from drp_models.config import ImageConfig, RSSMConfig
+from drp_models.context import ContextDecoder, ContextEncoder
 from drp_models.device import autocast, no_autocast
 from drp_models.latent_dynamics import sample_frames, select_frames
 from drp_models.networks import MLP, ConvEncoder, image_nll
@@ -92,11 +92,14 @@ class WorldModel(nn.Module):
         seed: int = 0,
     ) -> None:
         super().__init__()
-        if variant.pretrained and pretrained is None:
-            raise ValueError(f"variant {variant.name!r} needs a pre-trained DRP model")
+        if variant.has_stack and pretrained is None:
+            raise ValueError(f"variant {variant.name!r} needs a DRP model (pre-trained, or "
+                             "randomly initialised for no-pre)")
         self.config, self.variant, self.action_dim = config, variant, action_dim
         self.device = torch.device(device)
-        self.pretrained = pretrained if variant.pretrained else None
+        self.pretrained = pretrained if variant.has_stack else None
+        self.z_grad = variant.z_grad or config.z_grad
+        self.updates = 0  # world-model updates so far (the warm-up freeze counts them)
         if image_cfg is None:
             image_cfg = (pretrained.config.image if self.pretrained is not None
                          else ImageConfig(image_size=config.image_size,
@@ -134,10 +137,20 @@ class WorldModel(nn.Module):
                               classes=config.classes, kl_balance=config.kl_balance,
                               free_nats=config.free_nats)
         self.rssm = RSSM(rssm_cfg, embed_dim, action_dim)
-        self.context_encoder = ContextEncoder(self.image_cfg)
-        self.decoder = ContextDecoder(self.rssm.feature_dim, self.image_cfg,
-                                      heads=config.context_heads,
-                                      context_drop=config.context_drop)
+        if variant.decoder == "pretrained":  # APV / IPV: the pre-trained decoder (and context)
+            dynamics = self.pretrained.dynamics
+            if dynamics.rssm.feature_dim != self.rssm.feature_dim:
+                raise ValueError(
+                    f"variant {variant.name!r} decodes the ASDM's feature with the pre-trained "
+                    f"decoder, which reads {dynamics.rssm.feature_dim} values; the ASDM's is "
+                    f"{self.rssm.feature_dim} (set deter/stoch/classes to the model's)")
+            self.decoder: nn.Module = dynamics.decoder
+            self.context_encoder: nn.Module | None = dynamics.context_encoder
+        else:
+            self.context_encoder = ContextEncoder(self.image_cfg)
+            self.decoder = ContextDecoder(self.rssm.feature_dim, self.image_cfg,
+                                          heads=config.context_heads,
+                                          context_drop=config.context_drop)
         self.reward = MLP(self.rssm.feature_dim, 1, config.reward_units, config.reward_layers)
 
         self.intrinsic = None
@@ -155,24 +168,39 @@ class WorldModel(nn.Module):
 
     # ------------------------------------------------------------------ parameters / optimizers
     def asdm_parameters(self) -> list[nn.Parameter]:
-        """Parameters trained by L_action (Eq. 9): ASDM RSSM, bridge, decoder, context, reward."""
-        mods = [self.rssm, self.context_encoder, self.decoder, self.reward]
-        mods += [m for m in (self.bridge, self.encoder) if m is not None]
-        return [p for m in mods for p in m.parameters()]
+        """Parameters trained by L_action (Eq. 9) at ``model_lr``: ASDM RSSM, bridge (or own
+        encoder), decoder, context encoder, reward head."""
+        mods = [self.rssm, self.context_encoder, self.decoder, self.reward, self.bridge,
+                self.encoder]
+        return [p for m in mods if m is not None for p in m.parameters()]
 
     def _make_optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        cfg = self.config
+        """One Adam per part: "asdm" (model_lr); "dae" and "dynamics" for the stack.
+
+        The stack learns slowly (dae_lr, dynamics_lr; Eq. 7, 8) where its weights are
+        pre-trained; at model_lr where they start random (no-pre; no-dyn's dynamics) or, as
+        in APV / IPV, where L_action trains the pre-trained encoder and RSSM."""
+        cfg, v = self.config, self.variant
 
         def make(params, lr: float) -> torch.optim.Optimizer:
             return adam(params, lr, cfg.adam_eps, cfg.fused_adam)
 
         opts = {"asdm": make(self.asdm_parameters(), cfg.model_lr)}
         if self.pretrained is not None:
-            if self.variant.uses_dae:
-                opts["dae"] = make(self.pretrained.mae.parameters(), cfg.dae_lr)
-            dyn_lr = cfg.model_lr if self.variant.reinit_dynamics else cfg.dynamics_lr
-            opts["dynamics"] = make(self.pretrained.dynamics.parameters(), dyn_lr)
+            if v.uses_dae:
+                opts["dae"] = make(self.pretrained.mae.parameters(),
+                                   cfg.model_lr if v.random_init else cfg.dae_lr)
+            fast = v.random_init or v.reinit_dynamics or v.decoder == "pretrained"
+            owned = {id(p) for p in self.asdm_parameters()}
+            stack = [p for p in self.pretrained.dynamics.parameters() if id(p) not in owned]
+            opts["dynamics"] = make(stack, cfg.model_lr if fast else cfg.dynamics_lr)
         return opts
+
+    def stack_frozen(self) -> bool:
+        """Whether this update leaves the pre-trained encoder and RSSM as they are (APV / IPV
+        on Meta-World during the warm-up updates)."""
+        return (self.variant.freeze_stack_in_warmup and self.config.benchmark == "metaworld"
+                and self.updates < self.config.warmup_updates)
 
     # --------------------------------------------------------------------------- the stack
     @property
@@ -261,12 +289,15 @@ class WorldModel(nn.Module):
                 a_agg = self.aggregate(full, context)
                 dynamics = self.pretrained.dynamics
                 image_embed = dynamics.encoder(pixels)
-                losses["dyn"], m, z_post = dynamics.loss(pixels, a_agg, is_first,
-                                                         embed=image_embed, decode=decode)  # Eq. 8
-                metrics.update({f"dyn/{k}": v for k, v in m.items()})
-                metrics["dyn/loss_dyn_ft"] = float(losses["dyn"].detach())
+                if self.variant.dyn_loss:
+                    losses["dyn"], m, z_post = dynamics.loss(
+                        pixels, a_agg, is_first, embed=image_embed, decode=decode)  # Eq. 8
+                    metrics.update({f"dyn/{k}": v for k, v in m.items()})
+                    metrics["dyn/loss_dyn_ft"] = float(losses["dyn"].detach())
+                else:  # APV / IPV: the action-free model's own loss has weight 0
+                    z_post, _ = dynamics.observe(pixels, a_agg, is_first, embed=image_embed)
                 z_feat = self.pretrained.dynamics.rssm.feature(z_post)
-                if cfg.z_grad == "detached":
+                if self.z_grad == "detached":
                     z_feat, image_embed = z_feat.detach(), image_embed.detach()
             losses["action"], m, post = self.action_loss(batch, z_feat, image_embed,
                                                          decode)  # Eq. 9
@@ -285,11 +316,14 @@ class WorldModel(nn.Module):
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
         total.backward()
+        frozen = self.stack_frozen()
         for name, opt in self.optimizers.items():
             params = [p for g in opt.param_groups for p in g["params"]]
             norm = torch.nn.utils.clip_grad_norm_(params, self.config.grad_clip)
             metrics[f"grad_norm/{name}"] = float(norm)
-            opt.step()
+            if not (frozen and name == "dynamics"):
+                opt.step()
+        self.updates += 1
         metrics["wm/loss_total"] = float(total.detach())
         return metrics, post.detach()
 
@@ -305,12 +339,16 @@ class WorldModel(nn.Module):
                                         is_first)
         feat = self.rssm.feature(post)
         b, t = pixels.shape[:2]
-        pick = torch.randint(0, t, (b,), device=pixels.device)  # one random frame per sequence
-        context = self.context_encoder(pixels[torch.arange(b, device=pixels.device), pick])
         feat_img, target_img = feat, pixels
         if decode is not None:
             feat_img, target_img = select_frames(feat, decode), select_frames(pixels, decode)
-        loss_image = image_nll(self.decoder(feat_img, context), target_img)
+        if self.context_encoder is None:  # APV: the pre-trained plain decoder
+            recon = self.decoder(feat_img)
+        else:  # the context c: one random frame of each sequence
+            pick = torch.randint(0, t, (b,), device=pixels.device)
+            context = self.context_encoder(pixels[torch.arange(b, device=pixels.device), pick])
+            recon = self.decoder(feat_img, context)
+        loss_image = image_nll(recon, target_img)
         target = batch["reward"].float()
         metrics: dict[str, float] = {}
         if self.intrinsic is not None and z_feat is not None:
@@ -377,6 +415,7 @@ class WorldModel(nn.Module):
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
             "intrinsic": None if self.intrinsic is None else self.intrinsic.state_dict(),
             "generator": self.generator.get_state(),
+            "updates": self.updates,
         }
 
     def load_state_dict_all(self, state: dict[str, Any]) -> None:
@@ -387,6 +426,7 @@ class WorldModel(nn.Module):
         if self.intrinsic is not None and state.get("intrinsic") is not None:
             self.intrinsic.load_state_dict(state["intrinsic"])
         self.generator.set_state(state["generator"].cpu())  # a CPU ByteTensor on every device
+        self.updates = int(state.get("updates", 0))
 
 
 def _null():

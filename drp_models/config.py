@@ -144,8 +144,19 @@ class ModelConfig:
     # False: L_dyn gradients flow into the DAE through a^agg in joint training (default).
     # True: a^agg is detached before the RSSM, so only L_MAE trains the DAE.
     detach_agg: bool = False
+    # IPV's pre-training: the latent dynamics model's image decoder also reads one context frame
+    # of the clip by cross-attention (drp_models/context.py). DRP's Eq. 6 has no context.
+    context: bool = False
+    context_heads: int = 4  # attention heads of the context cross-attention
+    context_drop: float = 0.75  # fraction of context tokens dropped in training (IPV)
 
     def __post_init__(self) -> None:
+        if self.context and (2 * self.image.cnn_depth) % self.context_heads:
+            raise ValueError(f"ModelConfig.context_heads ({self.context_heads}) must divide "
+                             f"2 * image.cnn_depth ({2 * self.image.cnn_depth})")
+        if not 0.0 <= self.context_drop < 1.0:
+            raise ValueError(f"ModelConfig.context_drop must be in [0, 1), got "
+                             f"{self.context_drop}")
         if self.action_source not in ACTION_SOURCES:
             raise ValueError(
                 f"ModelConfig.action_source must be one of {ACTION_SOURCES}, got "

@@ -16,8 +16,11 @@ Deviations from the paper's equations, all for stability or because the paper le
   its flow/coords cannot reach any output. Each inter-frame query may always attend to itself, so
   no row of the softmax is empty; [MAT] is always a key, so intra rows are never empty either.
   Returned per-keypoint features of invalid / hidden tokens are set to zero.
-- ``use_intra=False`` ("w/o Intra-Atten"): tokens get no intra-frame update, but [MAT] still reads
-  the frame's valid tokens by attention (without it a^agg would carry no motion at all).
+- ``use_intra=False`` ("w/o Intra-Atten"): Eq. 17 is removed from every block (no intra-frame
+  attention module, parameters or call), so no token reads another token of its frame. Without
+  it [MAT] would only ever read the [MAT]s of earlier frames (Eq. 18) and a^agg would carry no
+  motion at all; so [MAT] reads its frame by a parameter-free mean of the frame's valid token
+  outputs, added to it after the last block (before the final LayerNorm).
 - ``use_inter=False`` ("w/o Inter-Atten"): the inter-frame branch is dropped.
 
 There is no positional index over k, so permuting the keypoints permutes the per-keypoint outputs
@@ -87,8 +90,8 @@ class DualAttentionBlock(nn.Module):
                  use_inter: bool = True) -> None:
         super().__init__()
         self.use_intra, self.use_inter = use_intra, use_inter
-        self.norm_intra = nn.LayerNorm(dim)
-        self.intra = Attention(dim, heads)  # W^intra_{Q,K,V} (Eq. 13)
+        self.norm_intra = nn.LayerNorm(dim) if use_intra else None
+        self.intra = Attention(dim, heads) if use_intra else None  # W^intra_{Q,K,V} (Eq. 13)
         self.norm_inter = nn.LayerNorm(dim) if use_inter else None
         self.inter = Attention(dim, heads) if use_inter else None  # W^inter_{Q,K,V} (Eq. 15)
         hidden = int(dim * mlp_ratio)
@@ -99,13 +102,10 @@ class DualAttentionBlock(nn.Module):
         """z [B, T, N, d]; key_ok bool [B, T, N]: which tokens may be attended; time_ok bool
         [B, T, T] (optional): frame t may read frame s (default: s <= t, one causal clip)."""
         b, t, n, d = z.shape
-        x = self.norm_intra(z).reshape(b * t, n, d)
-        ok = key_ok.reshape(b * t, 1, 1, n)
         if self.use_intra:
+            x = self.norm_intra(z).reshape(b * t, n, d)
+            ok = key_ok.reshape(b * t, 1, 1, n)
             z = z + self.intra(x, x, ok).reshape(b, t, n, d)  # Eq. 17 (IntraAttn, Eq. 14)
-        else:  # only [MAT] reads the frame; tokens are not mixed
-            mat = self.intra(x[:, :1], x, ok).reshape(b, t, 1, d)
-            z = torch.cat([z[:, :, :1] + mat, z[:, :, 1:]], 2)
         if self.use_inter:
             x = self.norm_inter(z).permute(0, 2, 1, 3).reshape(b * n, t, d)
             if time_ok is None:
@@ -208,6 +208,10 @@ class DualAttentionEncoder(nn.Module):
         key_ok = torch.cat([torch.ones_like(ok[..., :1]), ok], 2)
         for block in self.blocks:
             z = block(z, key_ok, time_ok)
+        if not self.cfg.use_intra:  # [MAT] reads its frame by a mean of the valid tokens
+            weight = ok[..., None].to(z.dtype)
+            pooled = (z[:, :, 1:] * weight).sum(2) / weight.sum(2).clamp(min=1.0)
+            z = torch.cat([z[:, :, :1] + pooled[:, :, None], z[:, :, 1:]], 2)
         z = self.norm(z)
         tokens = torch.where(ok[..., None], z[:, :, 1:], 0.0)
         return DAEOutput(mat=z[:, :, 0], tokens=tokens)

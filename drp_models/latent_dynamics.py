@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from drp_models.config import ModelConfig
+from drp_models.context import ContextDecoder, ContextEncoder
 from drp_models.networks import ConvDecoder, ConvEncoder, image_nll
 from drp_models.rssm import RSSM, RSSMState
 
@@ -40,14 +41,37 @@ def sample_frames(batch: int, steps: int, fraction: float, generator: torch.Gene
 
 
 class LatentDynamicsModel(nn.Module):
-    """Conv encoder + RSSM (action = a^agg, or none) + conv decoder; :meth:`loss` is L_dyn."""
+    """Conv encoder + RSSM (action = a^agg, or none) + conv decoder; :meth:`loss` is L_dyn.
+
+    With ``ModelConfig.context`` (IPV's pre-training) the decoder is a context decoder that also
+    reads one random frame of each clip through ``context_encoder`` (None otherwise)."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
         self.encoder = ConvEncoder(cfg.image)
         self.rssm = RSSM(cfg.rssm, self.encoder.embed_dim, cfg.action_dim)
-        self.decoder = ConvDecoder(self.rssm.feature_dim, cfg.image)
+        self.context_encoder: ContextEncoder | None = None
+        if cfg.context:
+            self.context_encoder = ContextEncoder(cfg.image)
+            self.decoder: nn.Module = ContextDecoder(self.rssm.feature_dim, cfg.image,
+                                                     cfg.context_heads, cfg.context_drop)
+        else:
+            self.decoder = ConvDecoder(self.rssm.feature_dim, cfg.image)
+
+    def decode(self, feat: Tensor, pixels: Tensor | None = None) -> Tensor:
+        """Image means [B, T', H, W, 3] of features ``feat`` [B, T', F]; a context model reads
+        a random frame of each clip of ``pixels`` [B, T, H, W, 3] (the first when not
+        training)."""
+        if self.context_encoder is None:
+            return self.decoder(feat)
+        if pixels is None:
+            raise ValueError("a context decoder needs the clip's pixels to pick its context")
+        b, t = pixels.shape[:2]
+        rows = torch.arange(b, device=pixels.device)
+        pick = (torch.randint(0, t, (b,), device=pixels.device) if self.training
+                else torch.zeros(b, dtype=torch.long, device=pixels.device))
+        return self.decoder(feat, self.context_encoder(pixels[rows, pick]))
 
     def _check(self, pixels: Tensor, a_agg: Tensor | None, is_first: Tensor) -> None:
         if pixels.dim() != 5:
@@ -105,7 +129,7 @@ class LatentDynamicsModel(nn.Module):
         feat, target = self.rssm.feature(post), pixels
         if decode is not None:
             feat, target = select_frames(feat, decode), select_frames(pixels, decode)
-        recon = self.decoder(feat)
+        recon = self.decode(feat, pixels)
         nll = image_nll(recon, target)
         kl_loss, kl = self.rssm.kl_loss(post, prior)
         loss = nll + self.cfg.kl_weight * kl_loss
@@ -155,4 +179,4 @@ class LatentDynamicsModel(nn.Module):
             future = a_agg[:, context_steps:]
         last = post.index((slice(None), -1))
         prior = self.rssm.imagine(last, future, horizon)
-        return self.decoder(self.rssm.feature(prior))
+        return self.decode(self.rssm.feature(prior), ctx)

@@ -71,7 +71,10 @@ CHECKPOINT_FORMAT = "drp-pretrain"
 # logs and saves, where it runs); any other difference from the stored run is an error.
 APPLIED_ON_RESUME = ("steps", "log_every", "save_every", "keep_checkpoints", "progress",
                      "device", "amp")
-SCHEDULES = ("sequential", "joint")
+# "sequential": Deconstruct (L_MAE) then Recompose (L_dyn), as the paper; "joint": both at once;
+# "deconstruct": L_MAE only -- a DAE without dynamics pre-training (the "DRP w/o dyn." ablation),
+# its latent dynamics model left at initialisation.
+SCHEDULES = ("sequential", "joint", "deconstruct")
 DECONSTRUCT = ("deconstruct",)
 RECOMPOSE = ("recompose",)
 JOINT = ("deconstruct", "recompose")
@@ -83,7 +86,8 @@ ABLATIONS: dict[str, tuple[str, str, Any]] = {
     "no-intra": ("dae", "use_intra", False),  # w/o Intra-Atten
     "no-inter": ("dae", "use_inter", False),  # w/o Inter-Atten
     "global-flow": ("dae", "global_flow", True),  # Global Flow: one whole-field token per frame
-    "action-free": ("", "action_source", "none"),  # IPV baseline: action-free latent model
+    "action-free": ("", "action_source", "none"),  # APV / IPV: action-free latent model
+    "context": ("", "context", True),  # IPV: its decoder reads a context frame (with action-free)
 }
 
 
@@ -101,7 +105,7 @@ class PretrainConfig:
     adam_eps: float = 1e-5  # Adam epsilon (IPV / DreamerV2)
     grad_clip: float = 100.0  # global gradient-norm clip (IPV / DreamerV2)
     steps: int = 600_000  # training iterations (Table 5: 6e5)
-    schedule: str = "sequential"  # "sequential" (Deconstruct, then Recompose) | "joint"
+    schedule: str = "sequential"  # one of SCHEDULES (above)
     deconstruct_fraction: float = 0.5  # sequential: share of the steps spent on L_MAE only
     log_every: int = 100  # steps between metrics.jsonl / TensorBoard entries (means over them)
     save_every: int = 5000  # steps between checkpoints
@@ -168,6 +172,8 @@ def stages_at(cfg: PretrainConfig, model_cfg: ModelConfig, step: int) -> tuple[s
         return RECOMPOSE  # the action-free baseline has no DAE to deconstruct with
     if cfg.schedule == "joint":
         return JOINT
+    if cfg.schedule == "deconstruct":
+        return DECONSTRUCT
     return DECONSTRUCT if step < round(cfg.deconstruct_fraction * cfg.steps) else RECOMPOSE
 
 

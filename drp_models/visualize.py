@@ -101,7 +101,7 @@ def reconstruction_figure(model: DRPModel, batch: dict, out_png: str | Path) -> 
     device = next(model.parameters()).device
     b = _to_device(batch, device)
     post, _ = model.dynamics.observe(b["pixels"], _agg_or_none(model, b), b["is_first"])
-    recon = model.dynamics.decoder(model.dynamics.rssm.feature(post))
+    recon = model.dynamics.decode(model.dynamics.rssm.feature(post), b["pixels"])
     recon_u8 = postprocess(recon).cpu().numpy()
     truth = b["pixels"].cpu().numpy()
     rows, labels = [], []

@@ -1,10 +1,12 @@
 """Policy learning: lambda-returns (Eq. 10), actor/critic losses and gradient isolation."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
-from agents.behavior import Actor, ActorCritic, lambda_return
+from agents.behavior import ActorCritic, lambda_return
 from agents.config import FinetuneConfig
 from agents.variants import get_variant
 from agents.world_model import WorldModel
@@ -30,16 +32,35 @@ def test_lambda_return_limits():
         lambda_return(reward, value[:2], 0.5, 0.5)
 
 
-def test_actor_samples_in_bounds_with_entropy():
-    torch.manual_seed(0)
-    actor = Actor(8, 3, units=16, layers=1)
-    feat = torch.randn(64, 8)
-    dist = actor(feat)
+def test_entropy_term_widens_the_actor_and_its_sign_matters():
+    """With no reward and no value (zero heads), the actor loss is -eta * entropy only: steps
+    on it make the policy wider (its log-prob of its own samples falls); with eta < 0 narrower.
+    The mode is tanh(mean) and samples stay inside (-1, 1)."""
+    for eta, wider in ((1.0, True), (-1.0, False)):
+        cfg, wm, ac = _scratch_setup()
+        ac.config = dataclasses.replace(cfg, entropy=eta, return_norm=False)
+        with torch.no_grad():
+            for head in (wm.reward, ac.critic, ac.target_critic):
+                head.net[-1].weight.zero_()
+                head.net[-1].bias.zero_()
+        start = wm.rssm.initial(32)
+        feat = wm.rssm.feature(start)
+        with torch.no_grad():
+            before = float(-ac.actor(feat).log_prob(ac.actor(feat).sample()).mean())
+        opt = torch.optim.Adam(ac.actor.parameters(), lr=1e-2)
+        for _ in range(30):
+            actor_loss, _, _ = ac.losses(wm, start)
+            opt.zero_grad()
+            actor_loss.backward(inputs=list(ac.actor.parameters()))
+            opt.step()
+        with torch.no_grad():
+            after = float(-ac.actor(feat).log_prob(ac.actor(feat).sample()).mean())
+        assert (after > before) == wider, (eta, before, after)
+    dist = ac.actor(feat)
     a = dist.rsample()
-    assert a.shape == (64, 3) and a.abs().max() < 1.0
-    assert torch.isfinite(dist.log_prob(a)).all()
-    mode = actor.mode(feat)
-    assert mode.shape == (64, 3) and mode.abs().max() <= 1.0
+    assert a.shape == (32, 2) and a.abs().max() < 1.0
+    mean = ac.actor.net(feat).chunk(2, -1)[0]
+    torch.testing.assert_close(ac.actor.mode(feat), torch.tanh(5.0 * torch.tanh(mean / 5.0)))
 
 
 def _scratch_setup(seed=0):

@@ -140,25 +140,82 @@ def test_random_token_mask_counts():
     assert torch.equal(masked, again)
 
 
-@pytest.mark.parametrize(
-    "switch",
-    ["use_coord_emb", "use_temp_emb", "use_intra", "use_inter", "global_flow"],
-)
-def test_ablation_switches_build_and_run(switch):
-    value = switch == "global_flow"
-    cfg = dataclasses.replace(SMALL, **{switch: value})
-    torch.manual_seed(0)
+def _full_valid(seed=0, t=T):
+    batch = _batch(seed, t=t)
+    batch["atomic_mask"] = torch.ones_like(batch["atomic_mask"])
+    return batch
+
+
+def _changed(batch: dict, key: str, index: tuple, amount: float = 1.0) -> dict:
+    other = {k: v.clone() for k, v in batch.items()}
+    other[key][index] = other[key][index] + amount * torch.randn_like(other[key][index])
+    return other
+
+
+@pytest.mark.parametrize("use_coord_emb", [True, False])
+def test_coordinate_embedding_switch(use_coord_emb):
+    """Without the coordinate embedding the coordinates reach no output."""
+    enc = _encoder(dataclasses.replace(SMALL, use_coord_emb=use_coord_emb))
+    batch = _full_valid()
+    a, b = _run(enc, batch), _run(enc, _changed(batch, "atomic_coords", (slice(None),)))
+    assert torch.allclose(a.mat, b.mat) == (not use_coord_emb)
+    assert torch.allclose(a.tokens, b.tokens) == (not use_coord_emb)
+    assert (enc.coord_emb is None) == (not use_coord_emb)
+
+
+@pytest.mark.parametrize("use_temp_emb", [True, False])
+def test_temporal_embedding_switch(use_temp_emb):
+    """Without the temporal embedding the frames' positions reach no output."""
+    enc = _encoder(dataclasses.replace(SMALL, use_temp_emb=use_temp_emb))
+    batch = _full_valid()
+    seg = torch.zeros(B, T, dtype=torch.long)
+    pos = torch.arange(T).expand(B, T)
+    f, c, m = batch["atomic_flow"], batch["atomic_coords"], batch["atomic_mask"]
+    a = enc(f, c, m, positions=pos, segments=seg)
+    b = enc(f, c, m, positions=pos + 7, segments=seg)
+    assert torch.allclose(a.mat, b.mat, atol=1e-6) == (not use_temp_emb)
+    assert (enc.temp_emb is None) == (not use_temp_emb)
+
+
+@pytest.mark.parametrize("use_intra", [True, False])
+def test_intra_frame_switch(use_intra):
+    """Without intra-frame attention no token reads another token of its frame, no block holds
+    an intra-attention module, and [MAT] still reads its frame (by the mean of its tokens)."""
+    enc = _encoder(dataclasses.replace(SMALL, use_intra=use_intra))
+    assert all((blk.intra is None) == (not use_intra) for blk in enc.blocks)
+    batch = _full_valid()
+    a = _run(enc, batch)
+    b = _run(enc, _changed(batch, "atomic_flow", (slice(None), 2, 3)))  # token 3 of frame 2
+    others = [k for k in range(K) if k != 3]
+    mixed = not torch.allclose(a.tokens[:, 2, others], b.tokens[:, 2, others], atol=1e-6)
+    assert mixed == use_intra
+    assert not torch.allclose(a.mat[:, 2], b.mat[:, 2])  # [MAT] reads the frame either way
+    torch.testing.assert_close(a.mat[:, :2], b.mat[:, :2])  # and never the future
+
+
+@pytest.mark.parametrize("use_inter", [True, False])
+def test_inter_frame_switch(use_inter):
+    """Without inter-frame attention a frame's outputs read no other frame."""
+    enc = _encoder(dataclasses.replace(SMALL, use_inter=use_inter))
+    assert all((blk.inter is None) == (not use_inter) for blk in enc.blocks)
+    batch = _full_valid()
+    a, b = _run(enc, batch), _run(enc, _changed(batch, "atomic_flow", (slice(None), 1)))
+    same_later = torch.allclose(a.mat[:, 2:], b.mat[:, 2:], atol=1e-6) and torch.allclose(
+        a.tokens[:, 2:], b.tokens[:, 2:], atol=1e-6)
+    assert same_later == (not use_inter)
+
+
+def test_global_flow_switch_has_one_token_per_frame():
+    cfg = dataclasses.replace(SMALL, global_flow=True)
+    assert cfg.num_points == 1
     mae = MotionMAE(cfg)
-    k = cfg.num_points
-    batch = _batch(k=k)
-    loss, _ = mae.loss(batch, torch.Generator().manual_seed(0))
-    loss.backward()
-    assert torch.isfinite(loss)
-    assert mae.aggregate(batch).shape == (B, T, cfg.dim)
-    if switch == "global_flow":
-        assert k == 1
-        with pytest.raises(ValueError, match="global_flow"):
-            mae.aggregate(_batch(k=16))
+    batch = _batch(k=1, t=6)
+    batch["atomic_mask"][:, 1:] = 1.0
+    loss, metrics = mae.loss(batch, torch.Generator().manual_seed(0))
+    assert torch.isfinite(loss) and metrics["mae_masked"] > 0  # frames masked over the clip
+    assert mae.aggregate(batch).shape == (B, 6, cfg.dim)
+    with pytest.raises(ValueError, match="global_flow"):
+        mae.aggregate(_batch(k=16))
 
 
 def test_bad_inputs_raise():

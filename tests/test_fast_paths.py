@@ -6,8 +6,8 @@ import math
 import pytest
 import torch
 
-from agents.context import ContextDecoder, ContextEncoder, CrossAttention
 from drp_models.config import ImageConfig, RSSMConfig
+from drp_models.context import ContextDecoder, ContextEncoder, CrossAttention
 from drp_models.latent_dynamics import sample_frames, select_frames
 from drp_models.networks import ConvDecoder, image_nll
 from drp_models.optim import adam

@@ -11,12 +11,23 @@ def features(seed: int, batch: int = 4, steps: int = 10, dim: int = 32, shift: f
     return torch.randn(batch, steps, dim, generator=generator) + shift
 
 
-def test_shape_and_non_negative():
-    bonus = IntrinsicBonus(feature_dim=32, queue_size=256)
-    out = bonus(features(0).requires_grad_())
-    assert out.shape == (4, 10)
-    assert out.dtype == torch.float32 and not out.requires_grad
-    assert torch.all(out >= 0) and torch.all(torch.isfinite(out))
+def test_novel_features_get_a_larger_bonus_than_familiar_ones():
+    """The bonus is the mean distance to the k nearest queue entries of the window-averaged,
+    projected feature: a sequence far from everything seen gets more than one seen before."""
+    bonus = IntrinsicBonus(feature_dim=32, k=4, queue_size=512, avg_window=1)
+    familiar = torch.zeros(2, 10, 32)
+    for _ in range(5):  # the queue fills with (near) the same point
+        bonus(familiar + 0.01 * torch.randn(2, 10, 32, generator=torch.Generator().manual_seed(1)))
+    far = torch.full((1, 10, 32), 50.0)
+    mixed = torch.cat([familiar[:1], far], 0)
+    out = bonus(mixed)
+    assert out.shape == (2, 10) and not out.requires_grad
+    assert float(out[1].min()) > 10 * float(out[0].max())
+    # the raw value before normalisation: mean distance to the 4 nearest projected entries
+    raw = IntrinsicBonus(feature_dim=32, k=1, queue_size=8, avg_window=1, norm_momentum=1.0)
+    x = torch.randn(1, 2, 32)
+    out = raw(x)  # each point's nearest entry is itself: distance 0
+    torch.testing.assert_close(out, torch.zeros(1, 2))
 
 
 def test_queue_fills_up_to_its_size():

@@ -70,11 +70,21 @@ def test_config_errors():
         RSSMConfig(kl_balance=1.5)
 
 
-def test_device_helpers():
-    dev = default_device()
-    assert dev.type in ("cpu", "cuda")
-    with autocast(dev):
-        assert torch.ones(2).sum().item() == 2.0
+def test_autocast_choice_per_device():
+    """bf16 autocast: on CUDA by default; on CPU only when asked and the CPU has native bf16;
+    no_autocast turns it off inside an autocast region."""
+    from drp_models.device import cpu_bf16_supported, no_autocast
+
+    assert default_device().type == ("cuda" if torch.cuda.is_available() else "cpu")
+    with autocast("cpu"):
+        assert not torch.is_autocast_enabled("cpu")
+    with autocast("cpu", cpu=True):
+        assert torch.is_autocast_enabled("cpu") == cpu_bf16_supported()
+        if cpu_bf16_supported():
+            assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.bfloat16
+        with no_autocast("cpu"):
+            assert not torch.is_autocast_enabled("cpu")
+            assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.float32
 
 
 def test_latent_dynamics_shapes_action_and_action_free():

@@ -63,16 +63,28 @@ def test_action_free_rssm():
     assert rssm.imagine(post.index((slice(None), -1)), None, horizon=3).deter.shape == (2, 3, 32)
 
 
-def test_kl_non_negative_and_balanced():
+def test_kl_balance_0_8_splits_the_gradient_between_prior_and_posterior():
+    """loss = 0.8 KL[sg(q) || p] + 0.2 KL[q || sg(p)]: the prior's logits get 0.8 of the plain
+    KL's gradient and the posterior's 0.2, while the value is the KL itself (no free nats);
+    with free nats above the KL the loss is the constant and no gradient flows."""
     rssm = _rssm()
     post, prior = rssm.observe(torch.randn(4, 5, 7), torch.randn(4, 5, 3),
                                torch.zeros(4, 5, dtype=torch.bool))
+
+    def grads(fn):
+        q = post.logits.detach().requires_grad_(True)
+        p = prior.logits.detach().requires_grad_(True)
+        fn(RSSMState(post.deter, post.stoch, q), RSSMState(prior.deter, prior.stoch, p)).backward()
+        return q.grad, p.grad
+
+    plain_q, plain_p = grads(lambda q, p: categorical_kl(q.logits, p.logits).mean())
+    bal_q, bal_p = grads(lambda q, p: rssm.kl_loss(q, p, balance=0.8, free_nats=0.0)[0])
+    torch.testing.assert_close(bal_p, 0.8 * plain_p)
+    torch.testing.assert_close(bal_q, 0.2 * plain_q)
     loss, kl = rssm.kl_loss(post, prior, balance=0.8, free_nats=0.0)
-    assert kl.item() >= 0 and loss.item() >= 0
-    assert torch.allclose(loss, kl, atol=1e-6)  # both sides equal in value without free nats
-    loss_free, _ = rssm.kl_loss(post, prior, balance=0.8, free_nats=1e3)
-    assert loss_free.item() == pytest.approx(1e3)
-    assert categorical_kl(prior.logits, prior.logits).abs().max().item() < 1e-5
+    torch.testing.assert_close(loss, kl)
+    free_q, free_p = grads(lambda q, p: rssm.kl_loss(q, p, balance=0.8, free_nats=1e3)[0])
+    assert free_q.abs().sum() == 0 and free_p.abs().sum() == 0
 
 
 def test_kl_balance_splits_gradients():

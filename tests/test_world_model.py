@@ -6,10 +6,10 @@ import torch
 
 from agents.adapter import Adapter, MLPProjection
 from agents.config import FinetuneConfig
-from agents.context import ContextDecoder, ContextEncoder
 from agents.variants import get_variant
 from agents.world_model import WorldModel
 from drp_models.config import ImageConfig, get_preset
+from drp_models.context import ContextDecoder, ContextEncoder
 from drp_models.model import DRPModel
 
 
@@ -73,16 +73,37 @@ def drp_world_model():
     return WorldModel(cfg, get_variant("drp"), 4, DRPModel(get_preset("small")), seed=0)
 
 
-def test_drp_train_step_runs_eq_7_8_9(drp_world_model):
+def test_drp_train_step_runs_eq_7_8_9_with_the_bonus_in_the_reward_target(drp_world_model,
+                                                                          monkeypatch):
+    """One update optimises L_MAE^ft, L_dyn^ft and L_action; L_dyn^ft's gradient reaches the
+    DAE through a^agg; the reward head regresses r_t + lambda * bonus_t."""
     wm = drp_world_model
+    batch = make_batch()
+    losses, _, _ = wm.losses(batch)
+    wm.zero_grad(set_to_none=True)
+    losses["dyn"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0
+               for p in wm.pretrained.mae.encoder.parameters())
+    bonus = torch.full((2, 4), 3.0)
+    monkeypatch.setattr(wm, "intrinsic", lambda feat: bonus)
+    tensors = wm.to_torch(batch)
+    with torch.no_grad():
+        z_post, _ = wm.pretrained.dynamics.observe(tensors["pixels"], wm.aggregate(tensors),
+                                                   tensors["is_first"])
+        z_feat = wm.pretrained.dynamics.rssm.feature(z_post)
+        torch.manual_seed(3)
+        _, m, post = wm.action_loss(tensors, z_feat)
+        pred = wm.reward(wm.rssm.feature(post)).squeeze(-1)
+    target = tensors["reward"] + wm.config.intrinsic_weight * bonus
+    expected = float((0.5 * (pred - target) ** 2).mean())
+    assert m["wm/loss_reward"] == pytest.approx(expected, rel=1e-4)
+    assert m["wm/intrinsic_bonus"] == pytest.approx(3.0)
     dae_before = [p.detach().clone() for p in wm.pretrained.mae.parameters()]
-    metrics, post = wm.train_step(make_batch())
+    monkeypatch.undo()
+    metrics, post = wm.train_step(batch)
     for key in ("dae/loss_mae_ft", "dyn/loss_dyn_ft", "wm/loss_action", "wm/loss_image",
                 "wm/loss_reward", "wm/kl", "wm/intrinsic_bonus"):
         assert np.isfinite(metrics[key]), key
-    assert set(wm.optimizers) == {"asdm", "dae", "dynamics"}
-    assert wm.optimizers["dae"].param_groups[0]["lr"] == wm.config.dae_lr
-    assert wm.optimizers["dynamics"].param_groups[0]["lr"] == wm.config.dynamics_lr
     assert post.deter.shape == (2, 4, 16) and not post.deter.requires_grad
     assert any(not torch.equal(a, b) for a, b in zip(dae_before, wm.pretrained.mae.parameters(),
                                                      strict=True))

@@ -1,4 +1,5 @@
-"""IPV context c for the ASDM's decoder p(o_t | s_t, c) (Eq. 9).
+"""The IPV context c of an image decoder p(o_t | s_t, c): the ASDM's decoder in fine-tuning
+(Eq. 9), and the decoder of IPV's action-free latent model in its pre-training.
 
 A context encoder reads ONE random frame of each training sequence; its feature maps enter the
 image decoder by cross-attention at the 8 x 8 and 16 x 16 stages (query: the decoder's map;
