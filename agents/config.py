@@ -124,6 +124,7 @@ class FinetuneConfig:
     # attention and small recurrent steps are slower in bf16 on CPU, so they stay float32.
     cpu_bf16: bool = True
     fused_adam: bool = True  # PyTorch's fused Adam kernel where available (same update rule)
+    memory_check: bool = True  # refuse a run whose update cannot fit (agents/memory.py)
 
     # --- update cost (docs/speed.md) ------------------------------------------------------------
     # Fraction of each sequence's frames whose image term (Eq. 8 and 9) is decoded; the rest

@@ -48,6 +48,7 @@ import drp_envs  # noqa: F401  (registers the DRP/* ids)
 from agents.behavior import ActorCritic
 from agents.config import FinetuneConfig
 from agents.evaluation import run_episodes
+from agents.memory import check_update_memory
 from agents.persistence import (
     apply_resume_changes,
     read_run,
@@ -188,6 +189,8 @@ class Finetuner:
         self._logger = None
         self._last_eval: dict[str, Any] | None = None
         self._without_replay = False  # loaded with with_replay=False: never save or train
+        if config.memory_check:  # measured on one sequence, before any env step
+            self.memory_estimate = check_update_memory(self)
 
     # ---------------------------------------------------------------------------- building
     @classmethod
