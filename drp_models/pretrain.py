@@ -49,7 +49,6 @@ from tqdm import tqdm
 from drp_models.checkpoint import (
     capture_rng_state,
     checkpoint_path,
-    latest_checkpoint,
     load_checkpoint,
     load_newest_good,
     prune_checkpoints,
@@ -581,7 +580,7 @@ def _pretrain(cfg: PretrainConfig, logdir: Path) -> Path:
 
     out = logdir / "pretrained"
     if step < cfg.steps:  # stopped by a signal: keep the step reached, not final weights
-        if latest_checkpoint(logdir) != checkpoint_path(logdir, step) or ctx.rank != 0:
+        if step % cfg.save_every:  # the same on every rank: save() gathers from all of them
             save(step)
         logger.close()
         if ctx.owns_group:

@@ -8,8 +8,9 @@ function has returned, `RunInterrupted` (a ``KeyboardInterrupt``) is raised, so 
 it would on Ctrl-C, and ``drp`` commands report it on one line and exit with 128 + the signal
 number. A second signal stops at once, without saving (``KeyboardInterrupt``).
 
-Handlers are installed only in the main thread (Python delivers signals there), and only by the
-outermost wrapped call; the previous handlers come back when it returns.
+Handlers are installed only in the main thread (Python delivers signals there), only by the
+outermost wrapped call, and not for a signal the process ignores (``nohup``, a background job of
+a script); the previous handlers come back when it returns.
 """
 
 from __future__ import annotations
@@ -74,7 +75,8 @@ def stop_on_signals(function: F) -> F:
         outermost = _State.depth == 0
         if outermost:
             _State.signum = None
-            _State.previous = {s: signal.signal(s, _on_signal) for s in STOP_SIGNALS}
+            _State.previous = {s: signal.signal(s, _on_signal) for s in STOP_SIGNALS
+                               if signal.getsignal(s) is not signal.SIG_IGN}
         _State.depth += 1
         received = None
         try:

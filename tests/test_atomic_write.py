@@ -131,11 +131,22 @@ def test_read_only_folder_is_one_line_naming_it(tmp_path, monkeypatch):
     assert str(info.value) == f"cannot write in {tmp_path / 'sub'}: read-only file system"
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
-def test_unwritable_folder_for_real(tmp_path):
+def _read_only_folder(tmp_path):
+    """A folder with mode 0555, or a skip where this process writes into it anyway (root with
+    CAP_DAC_OVERRIDE)."""
     folder = tmp_path / "ro"
     folder.mkdir()
     folder.chmod(0o555)
+    try:
+        (folder / "probe").touch()
+    except PermissionError:
+        return folder
+    folder.chmod(0o755)
+    pytest.skip("this process writes into read-only folders")
+
+
+def test_unwritable_folder_for_real(tmp_path):
+    folder = _read_only_folder(tmp_path)
     try:
         with pytest.raises(FileWriteError, match=f"cannot write in {folder}: permission denied"):
             write_text(folder / "f.txt", "x")

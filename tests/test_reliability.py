@@ -307,11 +307,22 @@ def test_read_only_folder_is_one_line_naming_it(tmp_path, capsys, monkeypatch):
         f"drp finetune: error: cannot write in {tmp_path / 'r'}: read-only file system")
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
-def test_unwritable_logdir_for_real(tmp_path, capsys):
+def _read_only_folder(tmp_path):
+    """A folder with mode 0555, or a skip where this process writes into it anyway (root with
+    CAP_DAC_OVERRIDE)."""
     folder = tmp_path / "ro"
     folder.mkdir()
     folder.chmod(0o555)
+    try:
+        (folder / "probe").touch()
+    except PermissionError:
+        return folder
+    folder.chmod(0o755)
+    pytest.skip("this process writes into read-only folders")
+
+
+def test_unwritable_logdir_for_real(tmp_path, capsys):
+    folder = _read_only_folder(tmp_path)
     try:
         assert main([*CLI, "--logdir", str(folder / "run"), "--steps", "10"]) == 2
         assert f"cannot write in {folder}" in _one_line(capsys.readouterr().err)
