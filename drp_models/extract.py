@@ -50,7 +50,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import os
 import sys
 import time
 import traceback
@@ -63,6 +62,7 @@ import numpy as np
 from tqdm import tqdm
 
 from drp_envs.atomic import AtomicActionExtractor, AtomicConfig, extract_clip
+from drp_models.atomic_write import FileWriteError, atomic_path, remove_stale_temps, write_text
 from drp_models.corpora import LAYOUTS, VideoRecord, discover, load_frames
 from drp_models.video_io import VideoReadError
 
@@ -228,32 +228,8 @@ def _meta(config: AtomicConfig, min_frames: int, seed: int) -> dict:
     }
 
 
-def _write_atomic(path: Path, write) -> None:
-    """Write through ``write(tmp_path)`` into a temporary file, then rename it to ``path``."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def _remove_stale_tmp(path: Path) -> None:
-    """Delete temporary files of ``path`` left by killed runs (their process is gone)."""
-    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
-        pid = tmp.name.removeprefix(f".{path.name}.").removesuffix(".tmp")
-        if pid.isdigit() and int(pid) != os.getpid():
-            try:
-                os.kill(int(pid), 0)
-            except ProcessLookupError:
-                tmp.unlink(missing_ok=True)
-            except PermissionError:
-                pass  # alive, another user's
-
-
 def _write_json(path: Path, data: dict) -> None:
-    _write_atomic(path, lambda tmp: tmp.write_text(json.dumps(data, indent=1) + "\n"))
+    write_text(path, json.dumps(data, indent=1) + "\n")
 
 
 def _check_meta(out_dir: Path, meta: dict) -> None:
@@ -330,15 +306,15 @@ def _save_shard(path: Path, videos: list[dict], config: AtomicConfig) -> int:
         "labels": np.array([v["label"] or "" for v in videos], dtype=str),
     }
 
-    def write(tmp: Path) -> None:
-        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
-            for key, frame_shape in frame_shapes.items():
-                parts = [v[key] for v in videos]
-                _write_member(zf, key, parts, (total, *frame_shape), FRAME_DTYPES[key])
-            for key, array in small.items():
-                _write_member(zf, key, [array], array.shape, array.dtype)
-
-    _write_atomic(path, write)
+    with (
+        atomic_path(path) as tmp,
+        zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf,
+    ):
+        for key, frame_shape in frame_shapes.items():
+            parts = [v[key] for v in videos]
+            _write_member(zf, key, parts, (total, *frame_shape), FRAME_DTYPES[key])
+        for key, array in small.items():
+            _write_member(zf, key, [array], array.shape, array.dtype)
     return total
 
 
@@ -407,7 +383,7 @@ def extract_corpus(
             print(f"{path.name}: rebuilding: {why}")
     out.mkdir(parents=True, exist_ok=True)
     _check_meta(out, meta)
-    _remove_stale_tmp(path)
+    remove_stale_temps(out)  # temporaries of killed runs (their process is gone)
     start = time.perf_counter()
     videos: list[dict] = []
     extractor = AtomicActionExtractor(config)  # one for all videos: reset() restarts it
@@ -465,7 +441,7 @@ def _run(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             layout=args.layout,
         )
-    except ValueError as err:
+    except (ValueError, FileWriteError) as err:
         print(f"drp extract: error: {err}", file=sys.stderr)
         return 2
     return 0 if report.ok or not report.skipped else 1

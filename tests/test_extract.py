@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from drp_envs.atomic import AtomicConfig, extract_clip
+from drp_models.atomic_write import temp_path
 from drp_models.corpora import discover
 from drp_models.extract import (
     META_FILE,
@@ -96,7 +97,7 @@ def test_finished_shard_is_not_rebuilt(corpus, tmp_path):
 
 def test_leftover_tmp_file_of_a_killed_run_is_ignored(corpus, tmp_path):
     name = shard_name(0, 1)
-    leftover = tmp_path / f".{name}.{2**22 + 12345}.tmp"  # a pid above Linux's pid_max
+    leftover = temp_path(tmp_path / name, pid=2**22 + 12345)  # a pid above Linux's pid_max
     leftover.write_bytes(b"half a shard")
     report = extract_corpus(corpus, tmp_path, config=CONFIG, progress=False)
     assert report.rebuilt and report.ok == list(GOOD)
