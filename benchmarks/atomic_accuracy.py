@@ -79,6 +79,7 @@ VARIANTS: dict[str, dict] = {
     "lk+fg-flow": {"tracker": "lk", "snap_distance": 0.0, "min_motion_share": 0.0},
     "lk+fg+snap+share": {"tracker": "lk"},
     "dis-stock": {"dis_refinement": 5, "dis_patch_stride": 3},
+    "dis-fast": {"dis_preset": "fast", "dis_refinement": 5},
     "flow-track": {"flow_on_foreground": False, "snap_distance": 0.0, "min_motion_share": 0.0},
     "flow-track+snap": {"flow_on_foreground": False, "min_motion_share": 0.0},
     "fg+flow+snap": {"min_motion_share": 0.0},
