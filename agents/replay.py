@@ -11,7 +11,7 @@ reset), the reward received on arriving at ``o_t`` (0 at a reset), ``is_first``,
 ``is_terminal`` and ``episode_step`` (the step's index in its episode, 0 at a reset; counted by
 the buffer from ``is_first``).
 
-Memory (K=16, P=16, 64 x 64, 4-dim actions: 20,646 bytes a step, ``bytes_per_transition``):
+Memory (K=16, P=16, 64 x 64, 4-dim actions: 20,650 bytes a step, ``bytes_per_transition``):
 
 ==================  =============================  =========================================
 field               stored as                      sampled as
