@@ -11,8 +11,10 @@ Presets (``for_env(env_id, preset)``):
   latents, 4 x 400 ELU actor/critic/reward heads).
 - ``"small"``: runs on two CPU cores. It changes exactly the fields in :data:`SMALL_PRESET`:
   ASDM RSSM (deter/hidden 200, 16 x 16 latents), adapter width, heads (2 x 200), conv depth 16 of
-  the context encoder/decoder (and of the scratch image encoder), batch 16 and sequence length 32.
-  Everything else (learning rates, horizon, discount, prefill, ...) stays at the paper's value.
+  the context encoder/decoder (and of the scratch image encoder), batch 16 and sequence length 32,
+  and the image terms of Eq. 8-9 estimated on a quarter of each sequence's frames
+  (``decode_fraction``). Everything else (learning rates, horizon, discount, prefill, ...) stays
+  at the paper's value.
 """
 
 from __future__ import annotations
@@ -206,6 +208,8 @@ SMALL_PRESET: dict[str, Any] = {
     "reward_layers": 2, "reward_units": 200,
     "cnn_depth": 16, "adapter_dim": 200, "adapter_group_dim": 32, "adapter_heads": 4,
     "context_heads": 2, "batch_size": 16, "seq_len": 32,
+    # CPU budget: decode a quarter of each sequence's frames for the image terms (docs/speed.md)
+    "decode_fraction": 0.25,
 }
 
 
