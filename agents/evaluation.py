@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 
 from drp_models.atomic_write import atomic_path
+from drp_models.video_io import open_video_writer
 
 
 def random_policy(action_space: gym.spaces.Box, seed: int = 0) -> Callable[[Any], np.ndarray]:
@@ -45,8 +46,11 @@ def _benchmark(env: gym.Env) -> str | None:
 
 
 def write_video(frames: list[np.ndarray], path: str | Path, fps: int = 20, scale: int = 4) -> Path:
-    """Write uint8 RGB frames [H, W, 3] to an mp4 (atomically), upscaled ``scale`` x (nearest
-    neighbour)."""
+    """Write uint8 RGB frames [H, W, 3] to an mp4 (mp4v), upscaled ``scale`` x (nearest
+    neighbour), one frame at a time.
+
+    Written atomically (``atomic_path``): a full disk or a folder that cannot be written is a
+    one-line ``FileWriteError`` and leaves no temporary file."""
     import cv2
 
     if not frames:
@@ -55,15 +59,14 @@ def write_video(frames: list[np.ndarray], path: str | Path, fps: int = 20, scale
     first = np.asarray(frames[0])
     height, width = first.shape[0] * scale, first.shape[1] * scale
     with atomic_path(path) as tmp:
-        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps,
-                                 (width, height))
-        if not writer.isOpened():
-            raise RuntimeError(f"OpenCV could not open a video writer for {path}")
-        for frame in frames:
-            big = cv2.resize(np.asarray(frame, np.uint8), (width, height),
-                             interpolation=cv2.INTER_NEAREST)
-            writer.write(cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
-        writer.release()
+        writer = open_video_writer(tmp, "mp4v", fps, (width, height), name=path.name)
+        try:
+            for frame in frames:
+                big = cv2.resize(np.asarray(frame, np.uint8), (width, height),
+                                 interpolation=cv2.INTER_NEAREST)
+                writer.write(cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
+        finally:
+            writer.release()
     return path
 
 

@@ -16,7 +16,9 @@ evaluation targets: the DMCR tasks (walker, hopper, cheetah) and the six Meta-Wo
 Each video starts after a random number of unrecorded steps (so clips show different phases of
 the motion) and is written as ``<source>-<n>.mp4``; ``labels.json`` maps every video id to its
 source (the clip label, e.g. for t-SNE colouring), and ``corpus.json`` records the settings. The
-folder is a corpus of the ``"files"`` layout that ``drp extract`` reads as is.
+folder is a corpus of the ``"files"`` layout that ``drp extract`` reads as is. Every file is
+written atomically (``drp_models.atomic_write``): a full disk or a folder that cannot be written is
+one ``FileWriteError`` line, and the temporaries of a killed run are removed at the next start.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from drp_models.atomic_write import FileWriteError, ensure_folder, remove_stale_temps, write_text
 from drp_models.video_io import write_video
 
 EVALUATION_TARGETS = (  # never rendered into the pre-training corpus
@@ -262,10 +265,8 @@ def _render_source(
         for n in range(count):
             video = recorder.episode(frames, video_seed(seed, source.name, n))
             video_id = f"{source.name}-{n}"
-            final = Path(out_dir) / f"{video_id}.mp4"
-            tmp = final.with_name(f".{video_id}.tmp.mp4")  # hidden: corpus discovery skips it
-            write_video(tmp, video, fps=fps)
-            os.replace(tmp, final)
+            # atomic, through a hidden temporary that corpus discovery skips
+            final = write_video(Path(out_dir) / f"{video_id}.mp4", video, fps=fps)
             written.append((video_id, final.name, len(video)))
     finally:
         recorder.close()
@@ -307,8 +308,8 @@ def render_corpus(
     ):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = ensure_folder(out_dir)
+    remove_stale_temps(out)  # videos and JSON files cut short by a killed run
     start = time.perf_counter()
     jobs = [(s, str(out), videos_per_source, frames, seed, image_size) for s in sources]
     bar = tqdm(total=len(sources), desc="render sources", unit="source", disable=not progress)
@@ -333,7 +334,7 @@ def render_corpus(
         for video_id, file_name, _ in written:
             labels[video_id] = source.name
             paths.append(out / file_name)
-    labels_path.write_text(json.dumps(dict(sorted(labels.items())), indent=1) + "\n")
+    write_text(labels_path, json.dumps(dict(sorted(labels.items())), indent=1) + "\n")
     total_frames = sum(n for written in results for _, _, n in written)
     settings = {
         "sources": [asdict(s) for s in sources],
@@ -346,7 +347,7 @@ def render_corpus(
         "seconds": round(seconds, 2),
         "videos_per_second": round(len(paths) / seconds, 3),
     }
-    (out / "corpus.json").write_text(json.dumps(settings, indent=1) + "\n")
+    write_text(out / "corpus.json", json.dumps(settings, indent=1) + "\n")
     if progress:
         print(
             f"rendered {len(paths)} videos ({total_frames} frames) from {len(sources)} sources "
@@ -372,7 +373,7 @@ def _run(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             workers=args.workers,
         )
-    except ValueError as err:
+    except (ValueError, FileWriteError) as err:
         print(f"drp videos: error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -9,6 +9,11 @@ Writing uses ``cv2.VideoWriter`` with a codec chosen by the file extension. With
 opencv-python-headless 5.1 on Linux these are measured to work: ``mp4v`` for ``.mp4``, VP8 for
 ``.webm``, ``MJPG`` for ``.avi`` and lossless ``FFV1`` for ``.mkv`` (H.264 ``avc1`` does not: the
 wheel only carries a hardware encoder).
+
+Every video is written atomically (``drp_models.atomic_write.atomic_path``): readers see the old
+file or the whole new one, a failed write leaves no temporary behind, and a full disk or a folder
+that cannot be written is a one-line ``FileWriteError``. :func:`open_video_writer` is the one place
+a ``cv2.VideoWriter`` is opened on such a temporary.
 """
 
 from __future__ import annotations
@@ -17,6 +22,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from drp_models import atomic_write
 
 VIDEO_EXTENSIONS = (".mp4", ".webm", ".avi", ".mkv", ".mov")
 FRAME_EXTENSIONS = (".jpg", ".jpeg", ".png")
@@ -88,13 +95,18 @@ def write_video(
     """Write RGB frames ``uint8 [T, H, W, 3]`` to a video file; the codec follows the extension.
 
     Args:
-        path: output file; ``.mp4``, ``.webm``, ``.avi`` or ``.mkv`` (parents are created).
+        path: output file; ``.mp4``, ``.webm``, ``.avi`` or ``.mkv`` (parents are created),
+            written atomically.
         frames: uint8 ``[T, H, W, 3]`` RGB, T >= 1.
         fps: frame rate stored in the container.
         codec: a FourCC overriding the per-extension default of ``WRITE_CODECS``.
 
     Returns:
         ``path`` as a :class:`Path`.
+
+    Raises:
+        ValueError: bad frames, fps or codec.
+        FileWriteError: a full disk or a folder that cannot be written (one line).
     """
     path = Path(path)
     frames = np.asarray(frames)
@@ -113,17 +125,39 @@ def write_video(
         raise ValueError(f"codec must be a 4-character FourCC, got {codec!r}")
     if fps <= 0:
         raise ValueError(f"fps must be positive, got {fps}")
-    path.parent.mkdir(parents=True, exist_ok=True)
     height, width = frames.shape[1:3]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*codec), float(fps), (width, height))
-    try:
-        if not writer.isOpened():
-            raise ValueError(f"OpenCV cannot write {path.name!r} with codec {codec!r}")
-        for frame in frames:
-            writer.write(np.ascontiguousarray(frame[..., ::-1]))  # RGB -> BGR
-    finally:
-        writer.release()
+    with atomic_write.atomic_path(path) as tmp:
+        writer = open_video_writer(tmp, codec, fps, (width, height), name=path.name)
+        try:
+            for frame in frames:
+                writer.write(np.ascontiguousarray(frame[..., ::-1]))  # RGB -> BGR
+        finally:
+            writer.release()
     return path
+
+
+def open_video_writer(
+    tmp: str | Path, codec: str, fps: float, size: tuple[int, int], name: str | None = None
+) -> cv2.VideoWriter:
+    """An opened ``cv2.VideoWriter`` on ``tmp``, the temporary file of an ``atomic_path`` block.
+
+    OpenCV reports a file it cannot create only as a writer that is not opened, so the file is
+    first created through the atomic-write module's opener: a read-only folder or a full disk
+    raises the file system's ``OSError`` here, which ``atomic_path`` turns into its one-line
+    ``FileWriteError``. ``size`` is (width, height); ``name`` is the file named in the error of an
+    unusable codec (default: ``tmp``'s name).
+
+    Raises:
+        OSError: ``tmp`` cannot be created.
+        ValueError: OpenCV cannot write this container with ``codec``.
+    """
+    tmp = Path(tmp)
+    atomic_write._open_temp(tmp, binary=True).close()  # through the module: tests inject errors
+    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*codec), float(fps), size)
+    if not writer.isOpened():
+        writer.release()
+        raise ValueError(f"OpenCV cannot write {name or tmp.name!r} with codec {codec!r}")
+    return writer
 
 
 def frame_files(directory: str | Path) -> list[Path]:
