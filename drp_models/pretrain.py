@@ -350,11 +350,14 @@ def _checksum(model: torch.nn.Module) -> float:
 
 
 def plot_losses(logdir: str | Path, out: str | Path | None = None) -> Path | None:
-    """Plot every logged metric whose name contains "loss" to ``logdir/losses.png``."""
+    """Plot every logged metric whose name contains "loss" to ``logdir/losses.png``, written
+    atomically (a full disk or an unwritable folder is a one-line ``FileWriteError``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from drp_models.atomic_write import atomic_write
 
     entries = read_metrics(logdir)
     first = ("pretrain/mae_loss", "pretrain/dyn_loss")  # L_MAE (Eq. 5), L_dyn (Eq. 6) on top
@@ -372,8 +375,11 @@ def plot_losses(logdir: str | Path, out: str | Path | None = None) -> Path | Non
     axes[-1, 0].set_xlabel("step")
     fig.suptitle(f"DRP pre-training: {Path(logdir).name}", fontsize=10)
     fig.tight_layout()
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
+    try:
+        with atomic_write(out) as f:  # the format follows the suffix, as savefig(out) chose it
+            fig.savefig(f, format=out.suffix.lstrip(".").lower() or "png", dpi=100)
+    finally:
+        plt.close(fig)
     return out
 
 
