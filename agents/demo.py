@@ -18,6 +18,7 @@ import numpy as np
 from agents.evaluation import random_policy, run_episodes
 from agents.finetuner import Finetuner
 from agents.plotting import run_curve
+from drp_models.atomic_write import atomic_write, write_text
 
 DEMO_ENV = "DRP/WalkerRun-v0"
 DEMO_PRETRAINED = "drp-small-sim"
@@ -33,27 +34,38 @@ DEMO_OVERRIDES: dict[str, Any] = {
 }
 
 
-def _learning_curve(
-    logdir: Path, random_score: float, final: tuple[int, float], out_png: Path
-) -> Path:
+def curve_points(logdir: str | Path, final: tuple[int, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The evaluation points of the demo's learning curve: (env steps, score).
+
+    Every ``eval/score`` of the run's metrics.jsonl at its env step, then ``final`` (env steps,
+    score of the final evaluation, which has more episodes); a logged point at the final step is
+    replaced by it."""
+    x, y = run_curve(logdir, "eval/score")
+    if len(x) and x[-1] == final[0]:
+        x, y = x[:-1], y[:-1]
+    return np.append(x, final[0]), np.append(y, final[1])
+
+
+def learning_curve_figure(
+    logdir: str | Path, random_score: float, final: tuple[int, float], env_id: str = DEMO_ENV
+) -> Any:
+    """The demo's figure (a matplotlib Figure, 1200 x 456 pixels at its 120 dpi): the evaluation
+    return (:func:`curve_points`, the first line of the left axes), the training episodes' returns
+    and the random policy's score on the left; the fine-tuning losses on the right."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
-    x, y = run_curve(logdir, "eval/score")
-    if len(x) and x[-1] == final[0]:  # the final evaluation (more episodes) replaces it
-        x, y = x[:-1], y[:-1]
-    x, y = np.append(x, final[0]), np.append(y, final[1])
-    axes[0].plot(x, y, "o-", label="DRP agent (actor mode)")
+    axes[0].plot(*curve_points(logdir, final), "o-", label="DRP agent (actor mode)")
     tx, ty = run_curve(logdir, "train/return")
     if len(tx):
         axes[0].plot(tx, ty, "s", alpha=0.6, label="training episodes")
     axes[0].axhline(random_score, color="gray", ls="--", label="random policy")
     axes[0].set_xlabel("env steps")
     axes[0].set_ylabel("episode return")
-    axes[0].set_title(f"{DEMO_ENV}: evaluation return")
+    axes[0].set_title(f"{env_id}: evaluation return")
     axes[0].legend(fontsize="small")
     losses = (("wm/loss_action", "L_action (Eq. 9)"), ("wm/loss_reward", "reward NLL"),
               ("dae/loss_mae_ft", "L_MAE ft (Eq. 7)"))
@@ -64,13 +76,29 @@ def _learning_curve(
     axes[1].set_xlabel("env steps")
     axes[1].set_ylabel("loss / first value")
     axes[1].set_title("fine-tuning losses")
-    axes[1].legend(fontsize="small")
+    if axes[1].lines:  # none before the first update
+        axes[1].legend(fontsize="small")
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out_png)
-    plt.close(fig)
-    return out_png
+    return fig
+
+
+def write_learning_curve(
+    logdir: str | Path, random_score: float, final: tuple[int, float], out_png: str | Path,
+    env_id: str = DEMO_ENV,
+) -> Path:
+    """Save :func:`learning_curve_figure` as a PNG, atomically (a full disk or an unwritable
+    folder is a one-line ``FileWriteError``); returns ``out_png``."""
+    import matplotlib.pyplot as plt
+
+    fig = learning_curve_figure(logdir, random_score, final, env_id)
+    try:
+        with atomic_write(out_png) as f:
+            fig.savefig(f, format="png")
+    finally:
+        plt.close(fig)
+    return Path(out_png)
 
 
 def _eval_env_kwargs(ft: Finetuner) -> dict[str, Any]:
@@ -88,7 +116,8 @@ def run_demo(
     preset: str = "small",
     **overrides: Any,
 ) -> dict[str, Any]:
-    """Fine-tune, evaluate against a random policy, and write ``curve.png`` and ``eval.mp4``.
+    """Fine-tune, evaluate against a random policy, and write ``curve.png``, ``eval.mp4`` (the
+    first evaluation episode of the agent) and ``result.json``, each atomically.
 
     ``overrides`` are FinetuneConfig fields on top of :data:`DEMO_OVERRIDES`.
     """
@@ -96,28 +125,32 @@ def run_demo(
     start = time.time()
     ft = Finetuner.from_env(env_id, pretrained=pretrained, variant="drp", preset=preset,
                             seed=seed, logdir=out / "run", **{**DEMO_OVERRIDES, **overrides})
-    ft.train(steps)
-    eval_seed = 10_000 + seed  # episodes never seen in training, the same for both policies
-    agent = ft.evaluate(episodes=episodes, video_path=out / "eval.mp4", seed=eval_seed)
-    rand = run_episodes(env_id, random_policy(ft.action_space, seed), episodes, seed=eval_seed,
-                        env_kwargs=_eval_env_kwargs(ft))
-    final = (ft.env_steps, agent["score"])
-    curve = _learning_curve(out / "run", rand["score"], final, out / "curve.png")
-    result = {
-        "env": env_id,
-        "env_steps": ft.env_steps,
-        "updates": ft.updates,
-        "agent_return": agent["score"],
-        "agent_returns": agent["returns"],
-        "random_return": rand["score"],
-        "random_returns": rand["returns"],
-        "minutes": (time.time() - start) / 60,
-        "curve": str(curve),
-        "video": str(out / "eval.mp4"),
-        "run": str(out / "run"),
-    }
-    (out / "result.json").write_text(json.dumps(result, indent=1) + "\n")
-    ft.close()
+    try:
+        ft.train(steps)
+        eval_seed = 10_000 + seed  # episodes never seen in training, the same for both policies
+        agent = ft.evaluate(episodes=episodes, video_path=out / "eval.mp4", seed=eval_seed)
+        rand = run_episodes(env_id, random_policy(ft.action_space, seed), episodes,
+                            seed=eval_seed, env_kwargs=_eval_env_kwargs(ft))
+        final = (ft.env_steps, agent["score"])
+        curve = write_learning_curve(out / "run", rand["score"], final, out / "curve.png",
+                                     env_id)
+        result = {
+            "env": env_id,
+            "env_steps": ft.env_steps,
+            "updates": ft.updates,
+            "agent_return": agent["score"],
+            "agent_returns": agent["returns"],
+            "agent_lengths": agent["lengths"],
+            "random_return": rand["score"],
+            "random_returns": rand["returns"],
+            "minutes": (time.time() - start) / 60,
+            "curve": str(curve),
+            "video": str(out / "eval.mp4"),
+            "run": str(out / "run"),
+        }
+        write_text(out / "result.json", json.dumps(result, indent=1) + "\n")
+    finally:
+        ft.close()  # also on a failed write: the run folder's lock is released
     return result
 
 
