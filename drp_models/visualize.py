@@ -200,8 +200,9 @@ def visualize(
     """Write ``open_loop.png``, ``reconstruction.png`` and ``tsne.png`` into ``out_dir``.
 
     ``data`` is an atomic-action cache or raw videos, extracted into ``cache_dir`` (default
-    ``out_dir/atomic-cache``). Bad arguments raise ValueError / FileNotFoundError before any
-    work."""
+    ``out_dir/atomic-cache``). ``seed`` fixes the clips, the sampled latents of Figs. 15 and 16
+    and the t-SNE: the same inputs give the same figures. Bad arguments raise ValueError /
+    FileNotFoundError before any work."""
     from drp_models.device_arg import parse_device
     from drp_models.pretrained import load_pretrained, resolve_pretrained
 
@@ -221,10 +222,13 @@ def visualize(
     if labels is not None:
         _wanted_labels(sampler, labels)  # a typo fails before any figure is drawn
     batch = sampler.sample(num_clips)
-    paths = {
-        "open_loop": open_loop_figure(model, batch, out / "open_loop.png", context_steps),
-        "reconstruction": reconstruction_figure(model, batch, out / "reconstruction.png"),
-    }
+    cuda = [device.index or 0] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=cuda):  # the latents are sampled: seeded, state restored
+        torch.manual_seed(seed)
+        paths = {
+            "open_loop": open_loop_figure(model, batch, out / "open_loop.png", context_steps),
+            "reconstruction": reconstruction_figure(model, batch, out / "reconstruction.png"),
+        }
     if model.config.action_source == "mat" and (labelled or labels is not None):
         feats, labs = clip_motion_features(model, sampler, labels, clips_per_label, seed)
         paths["tsne"] = tsne_figure(feats, labs, out / "tsne.png", seed)

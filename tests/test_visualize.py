@@ -2,6 +2,7 @@
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -45,14 +46,83 @@ def corpus_and_model(tmp_path_factory):
     return cache, ckpt
 
 
-def test_visualize_writes_all_three_figures(corpus_and_model, tmp_path):
+@pytest.fixture(scope="module")
+def other_model(tmp_path_factory):
+    """The same architecture with other random weights."""
+    torch.manual_seed(1)
+    return save_pretrained(DRPModel(get_preset("small")), tmp_path_factory.mktemp("other") / "w")
+
+
+FIGURE_ARGS = dict(num_clips=2, context_steps=3, clips_per_label=4, seq_len=10, device="cpu")
+# Pixel sizes (height, width) at 120 dpi: Figs. 15 and 16 are T = 10 frames of 0.9 in by
+# 2 clips x 2 rows of 1 in + 0.6 in of title; the t-SNE of 2 labels is 5 x 4.5 in.
+SIZES = {"open_loop": (552, 1080), "reconstruction": (552, 1080), "tsne": (540, 600)}
+
+
+def _figures(checkpoint, cache, out, seed=0) -> dict[str, np.ndarray]:
+    paths = visualize(checkpoint, cache, out, seed=seed, **FIGURE_ARGS)
+    assert paths == {name: out / f"{name}.png" for name in SIZES}
+    return {name: cv2.imread(str(path)) for name, path in paths.items()}
+
+
+@pytest.fixture(scope="module")
+def figures(corpus_and_model, tmp_path_factory):
     cache, ckpt = corpus_and_model
-    paths = visualize(ckpt, cache, tmp_path, num_clips=2, context_steps=3, clips_per_label=4,
-                      seq_len=10, device="cpu")
-    assert set(paths) == {"open_loop", "reconstruction", "tsne"}
-    for path in paths.values():
-        assert path.is_file() and path.stat().st_size > 5000
-        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    return _figures(ckpt, cache, tmp_path_factory.mktemp("figures"))
+
+
+def _bands(changed_rows: np.ndarray) -> list[tuple[int, int]]:
+    """The runs of consecutive True rows, as (first, last)."""
+    runs: list[list[int]] = []
+    for y in np.flatnonzero(changed_rows):
+        if runs and y == runs[-1][1] + 1:
+            runs[-1][1] = y
+        else:
+            runs.append([y, y])
+    return [(a, b) for a, b in runs]
+
+
+def _changed_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return (a != b).any(axis=(1, 2))
+
+
+def test_visualize_writes_all_three_figures_at_their_size(figures):
+    for name, image in figures.items():
+        assert image is not None, name
+        shape = image.shape
+        assert shape == (*SIZES[name], 3), name
+        assert image.std() > 10  # drawn, not a blank page
+
+
+def test_same_inputs_same_figures(corpus_and_model, figures, tmp_path):
+    cache, ckpt = corpus_and_model
+    again = _figures(ckpt, cache, tmp_path)
+    for name in SIZES:
+        np.testing.assert_array_equal(again[name], figures[name], err_msg=name)
+
+
+def test_figures_follow_their_inputs(corpus_and_model, other_model, figures, tmp_path):
+    cache, ckpt = corpus_and_model
+    other_clips = _figures(ckpt, cache, tmp_path / "clips", seed=1)
+    other_weights = _figures(other_model, cache, tmp_path / "weights")
+    for name in SIZES:
+        clips_differ = bool((other_clips[name] != figures[name]).any())
+        weights_differ = bool((other_weights[name] != figures[name]).any())
+        assert clips_differ, f"{name} ignores the clips"
+        assert weights_differ, f"{name} ignores the model"
+    for name in ("open_loop", "reconstruction"):
+        # other clips change all four image rows (GT 0, model 0, GT 1, model 1) ...
+        rows = _bands(_changed_rows(other_clips[name], figures[name]))
+        assert len(rows) == 4, rows
+        # ... other weights only the model's rows: the ground truth stays as it was
+        changed = _changed_rows(other_weights[name], figures[name])
+        for (first, last), is_model_row in zip(rows, (False, True, False, True), strict=True):
+            row_changed = bool(changed[first : last + 1].any())
+            assert row_changed == is_model_row, f"{name}: image row at y={first}..{last}"
+        inside = np.zeros_like(changed)
+        for first, last in rows:
+            inside[first : last + 1] = True
+        assert not (changed & ~inside).any(), name
 
 
 def test_unknown_label_is_a_clear_error(corpus_and_model, tmp_path):
