@@ -1,4 +1,5 @@
-"""Environments inside worker processes: a worker whose parent is gone ends itself."""
+"""Environments inside worker processes: a worker whose parent is gone ends itself, and a
+process forked from one that rendered refuses to render instead of hanging."""
 
 from __future__ import annotations
 
@@ -8,6 +9,25 @@ import threading
 import time
 
 _watched_in: int | None = None  # the pid of the process whose parent is being watched
+_gl_pid: int | None = None  # the pid of the process that made this interpreter's GL contexts
+
+
+def claim_gl() -> None:
+    """Call before making or using a GL render context.
+
+    EGL and OSMesa keep driver threads and state that a ``fork`` does not carry over: a child
+    forked after its parent rendered blocks forever at its first render. Module state is copied
+    by the fork, so such a child sees its parent's pid here and gets a clear error instead.
+    """
+    global _gl_pid
+    pid = os.getpid()
+    if _gl_pid is not None and _gl_pid != pid:
+        raise RuntimeError(
+            "this process was forked from one that had already rendered with OpenGL, and "
+            "would hang at its first render: start worker processes with the 'spawn' method "
+            "(gym.make_vec(..., vectorization_mode='async', vector_kwargs={'context': "
+            "'spawn'})), or fork before rendering anything")
+    _gl_pid = pid
 
 
 def exit_with_parent(poll_seconds: float = 0.5) -> None:

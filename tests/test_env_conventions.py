@@ -160,3 +160,38 @@ def test_record_video_writes_the_episode(tmp_path):
     env.close()
     videos = list(tmp_path.glob("*.mp4"))
     assert len(videos) == 1 and videos[0].stat().st_size > 0
+
+
+def _render_in_child(conn, env_id: str) -> None:
+    import gymnasium as gym
+
+    try:
+        env = gym.make(env_id)
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+        conn.send("rendered")
+    except RuntimeError as err:
+        conn.send(f"refused: {err}")
+
+
+@pytest.mark.parametrize("env_id", ["DRP/Reach-v0", "DRP/WalkerRun-v0"])
+def test_a_child_forked_after_rendering_refuses_instead_of_hanging(env_id):
+    """EGL state does not survive a fork: a child forked after its parent rendered would block
+    at its first render; it raises a clear error naming 'spawn' instead."""
+    import multiprocessing
+
+    parent_env = gym.make(env_id)
+    parent_env.reset(seed=0)  # the parent renders
+    ctx = multiprocessing.get_context("fork")
+    here, there = ctx.Pipe()
+    child = ctx.Process(target=_render_in_child, args=(there, env_id))
+    child.start()
+    try:
+        assert here.poll(60), "the forked child hung"
+        message = here.recv()
+    finally:
+        child.join(10)
+        if child.is_alive():
+            child.kill()
+        parent_env.close()
+    assert message.startswith("refused:") and "spawn" in message

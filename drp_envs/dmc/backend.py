@@ -27,6 +27,7 @@ from gymnasium import spaces
 
 from drp_envs.dmc.randomizer import VisualRandomizer
 from drp_envs.ground_truth import BodyPoses, CameraView, SceneGeometry
+from drp_envs.processes import claim_gl
 
 SIM_STEPS_PER_EPISODE = 1000  # DMCR episodes: 1000 simulator steps (Sec. 10.2.1)
 DEFAULT_ACTION_REPEAT = 2  # DMCR action repeat (Sec. 10.2.1): 500 agent steps per episode
@@ -223,6 +224,7 @@ class FrameRenderer:
             mujoco.mjr_readPixels(self._seg, self._depth if depth else None, self.rect, context)
 
     def _pass(self, rgb: bool, depth: bool, segment: bool) -> None:
+        claim_gl()
         physics = self.physics
         mujoco.mjv_updateScene(
             physics.model.ptr,

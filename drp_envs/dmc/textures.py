@@ -14,6 +14,8 @@ import cv2
 import mujoco
 import numpy as np
 
+from drp_envs.processes import claim_gl
+
 PATTERN_SIZE = 128  # side (pixels) at which patterns are drawn before resizing to the texture
 CHECKER_CELLS = (2, 16)  # checker cells per side, drawn uniformly in [low, high]
 STRIPE_COUNT = (2, 20)  # stripes per side
@@ -177,6 +179,7 @@ def upload_textures(physics, tex_ids: list[int]) -> None:
     if not tex_ids:
         return
     model_ptr = physics.model.ptr
+    claim_gl()
     with physics.contexts.gl.make_current() as ctx:
         context_ptr = physics.contexts.mujoco.ptr
         for tex_id in tex_ids:

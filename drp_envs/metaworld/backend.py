@@ -29,6 +29,7 @@ from metaworld.env_dict import ALL_V3_ENVIRONMENTS, ML1_ARGS_KWARGS
 from metaworld.types import Task
 
 from drp_envs.ground_truth import BodyPoses, CameraView, SceneGeometry
+from drp_envs.processes import claim_gl
 
 EPISODE_STEPS = 500  # Meta-World's max_path_length; supplementary 10.2.2
 _FOREGROUND_GROUP = 5  # geom group (unused by Meta-World's assets) holding the moving visual geoms
@@ -123,6 +124,7 @@ class _CameraRenderer:
         if self._closed:
             raise RuntimeError("the Meta-World renderer is closed")
         global _exit_hook_registered
+        claim_gl()
         self._gl = mujoco.GLContext(self.size, self.size)
         self._gl.make_current()
         if not _exit_hook_registered:
