@@ -158,11 +158,12 @@ class RunLogger:
             )
         import cv2
 
+        from drp_models.video_io import open_video_writer
+
         out = self.logdir / VIDEO_DIR / f"{name.replace('/', '_')}-{int(step):09d}.mp4"
         height, width = frames.shape[1:3]
         with atomic_path(out) as tmp:
-            writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps,
-                                     (width, height))
+            writer = open_video_writer(tmp, "mp4v", fps, (width, height), out.name)
             for frame in frames:
                 writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
             writer.release()

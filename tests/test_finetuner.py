@@ -62,7 +62,14 @@ def test_end_to_end_train_evaluate_resume(small_pretrained, tmp_path):
     assert len(ft.replay) == 60 + 3  # every reset observation is stored too (is_first)
     result = ft.evaluate(1, video_path=tmp_path / "eval.mp4")
     assert result["episodes"] == 1 and result["lengths"] == [8]
-    assert 0.0 <= result["score"] <= 1.0 and (tmp_path / "eval.mp4").stat().st_size > 0
+    assert 0.0 <= result["score"] <= 1.0
+    import cv2
+
+    video = cv2.VideoCapture(str(tmp_path / "eval.mp4"))  # the episode's frames, upscaled 4x
+    frames = int(video.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, frame = video.read()
+    video.release()
+    assert ok and frame.shape == (256, 256, 3) and frames == result["lengths"][0] + 1
     metrics = read_metrics(logdir)
     keys = set().union(*metrics)
     assert {"train/return", "dae/loss_mae_ft", "dyn/loss_dyn_ft", "wm/loss_action",

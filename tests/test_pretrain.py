@@ -107,7 +107,11 @@ def test_pretrain_from_raw_videos_writes_the_run_folder(corpus, tmp_path):
     assert json.loads((logdir / "config.json").read_text())["model"] == config_to_dict(
         tiny_model())
     assert list(logdir.glob("events.out.tfevents.*"))
-    assert (logdir / "losses.png").stat().st_size > 1000
+    import cv2
+
+    curves = cv2.imread(str(logdir / "losses.png"))  # a real picture, with the run's curves
+    assert curves is not None and curves.shape[0] > 200 and curves.shape[1] > 300
+    assert len(np.unique(curves.reshape(-1, 3), axis=0)) > 10  # more than a blank canvas
     model = load_pretrained(out, device="cpu")
     final = load_checkpoint(latest_checkpoint(logdir))
     for name, tensor in model.state_dict().items():

@@ -120,14 +120,65 @@ def test_unknown_tasks_list_the_valid_ones():
         DMCRemasteredEnv(domain="walker", task="sprint")
 
 
-def test_preview_writes_png_and_mp4(tmp_path):
-    paths = write_preview(
-        "DRP/Reach-v0", tmp_path / "mw", num_resets=3, episode_steps=4, progress=False,
-        image_size=32, num_points=4, patch_size=8,
-    )
-    for path in paths:
-        assert path.exists() and path.stat().st_size > 0
+def _read_video(path):
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    ok, frame = cap.read()
+    while ok:
+        frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+        ok, frame = cap.read()
+    cap.release()
+    return frames
+
+
+def test_preview_writes_the_resets_and_the_episode_with_its_keypoints(tmp_path):
+    """first_frames.png tiles the resets' first frames; episode.mp4 has one picture per step,
+    each the frame o_{t-1} with the step's valid keypoints drawn where its tokens say."""
+    import cv2
+
+    from drp_envs.atomic import draw_keypoints
+
+    kwargs = dict(image_size=32, num_points=4, patch_size=8)
+    paths = write_preview("DRP/Reach-v0", tmp_path / "mw", num_resets=3, episode_steps=4,
+                          progress=False, **kwargs)
     assert paths.first_frames.name == "first_frames.png" and paths.episode.suffix == ".mp4"
+    env = gym.make("DRP/Reach-v0", **kwargs)
+    try:
+        firsts = [env.reset(seed=0 if i == 0 else None)[0]["pixels"] for i in range(3)]
+        obs, _ = env.reset(seed=0)
+        env.action_space.seed(0)
+        steps = [(obs["pixels"], obs)]
+        for _ in range(4):
+            prev = steps[-1][1]["pixels"]
+            obs, *_ = env.step(env.action_space.sample())
+            steps.append((prev, obs))
+    finally:
+        env.close()
+    grid = cv2.cvtColor(cv2.imread(str(paths.first_frames)), cv2.COLOR_BGR2RGB)
+    scale, tile = 8, 256  # 32 px frames upscaled to 256, 2 x 2 tiles with 2 px borders
+    assert grid.shape == (2 * (tile + 2) + 2, 2 * (tile + 2) + 2, 3)
+    for i, frame in enumerate(firsts):
+        r, c = divmod(i, 2)
+        y, x = 2 + r * (tile + 2), 2 + c * (tile + 2)
+        np.testing.assert_array_equal(grid[y:y + tile, x:x + tile],
+                                      np.kron(frame, np.ones((scale, scale, 1), np.uint8)))
+    keys = ("atomic_flow", "atomic_coords", "atomic_mask")
+    pictures = [draw_keypoints(prev, {k: o[k] for k in keys}, scale=scale) for prev, o in steps]
+    video = _read_video(paths.episode)
+    assert len(video) == 5 and video[0].shape == (256, 256, 3)
+    for i, frame in enumerate(video):  # the decoded frame is its own picture (mp4 is lossy)
+        errors = [np.abs(frame.astype(int) - p.astype(int)).mean() for p in pictures]
+        assert int(np.argmin(errors)) == i and errors[i] < 4.0
+    drawn = 0
+    for (prev, o), picture in zip(steps, pictures, strict=True):  # dots where the tokens say
+        plain = np.kron(prev, np.ones((scale, scale, 1), np.uint8))
+        for k in np.flatnonzero(o["atomic_mask"] > 0):
+            x, y = ((o["atomic_coords"][k] * 31 + 0.5) * scale).round().astype(int)
+            assert not np.array_equal(picture[y, x], plain[y, x])
+            drawn += 1
+    assert drawn > 0
 
 
 def test_preview_command(tmp_path, capsys):
