@@ -87,15 +87,6 @@ def _check_device(name: str | None) -> None:
         raise UsageError(f"--device: {err}") from err
 
 
-def _check_pretrained(path: str) -> None:
-    from drp_models.pretrained import resolve_pretrained
-
-    try:
-        resolve_pretrained(path)
-    except (FileNotFoundError, ValueError) as err:
-        raise UsageError(str(err)) from err
-
-
 def _print_result(result: dict, label: str) -> None:
     score = result["score"]
     extra = (
@@ -125,21 +116,17 @@ def _finetune(args: argparse.Namespace) -> int:
         seed = 0 if args.seed is None else args.seed
         logdir = Path(args.logdir) if args.logdir else default_logdir(variant.name, args.env,
                                                                        seed)
+        from agents.finetuner import Finetuner, read_weights
+        from agents.variants import weights_to_load
         from drp_models.checkpoint import list_checkpoints
 
-        resuming = bool(list_checkpoints(logdir))  # the run's own variant and weights
-        if variant.pretrained and args.pretrained is None and not resuming:
-            raise UsageError(
-                f"variant {variant.name!r} needs --pretrained PATH (a folder written by "
-                "drp pretrain); only 'scratch' runs without one"
-            )
-        if args.pretrained is not None:
-            _check_pretrained(args.pretrained)
-        from agents.finetuner import Finetuner
-
+        if not list_checkpoints(logdir):  # a resumed run keeps its own variant and weights
+            weights_to_load(variant, args.pretrained, shipped=False)
+        # read once, before anything is made: a bad --pretrained leaves no run folder behind
+        pretrained = None if args.pretrained is None else read_weights(args.pretrained)
         finetuner = Finetuner.from_env(
             args.env,
-            pretrained=args.pretrained,
+            pretrained=pretrained,
             variant=args.variant,
             preset=args.preset,
             seed=args.seed,

@@ -32,7 +32,6 @@ so that the filter never starts in the middle of an episode.
 
 from __future__ import annotations
 
-import json
 import time
 import warnings
 from collections import defaultdict
@@ -60,15 +59,17 @@ from agents.replay import ReplayBuffer
 from agents.run_checks import check_episode_lengths
 from agents.variants import (
     Variant,
-    check_atomic_shapes,
     check_observation_space,
     check_pretrained_config,
     get_variant,
+    weights_to_load,
 )
 from agents.world_model import FilterState, WorldModel
+from drp_envs.atomic import TokenSpec
 from drp_models.checkpoint import latest_checkpoint
 from drp_models.device import default_device
 from drp_models.device_arg import parse_device
+from drp_models.pretrained import PretrainedInfo, load_pretrained, read_pretrained
 from drp_models.run_lock import RunLock
 from drp_models.stop_signals import stop_on_signals, stop_requested
 
@@ -137,12 +138,15 @@ class Finetuner:
         self.logdir = Path(logdir) if logdir is not None else None
         self.device = torch.device(device) if device is not None else default_device()
         self.pretrained_source = pretrained_source
-        self.env_kwargs = dict(variant.env_kwargs)
-        if pretrained_model is not None:  # the env extracts the K and P the DAE was trained on
-            dae = pretrained_model.config.dae
-            if not dae.global_flow:
-                self.env_kwargs.setdefault("num_points", dae.num_points)
-            self.env_kwargs.setdefault("patch_size", dae.patch_size)
+        self.token_spec: TokenSpec | None = None
+        self.env_kwargs: dict[str, Any] = {}
+        if pretrained_model is not None:  # the env extracts the tokens the DAE was trained on
+            self.token_spec = TokenSpec.from_model(pretrained_model.config)
+            if self.token_spec.image_size != config.image_size:
+                raise ValueError(f"the config's image_size is {config.image_size}, the "
+                                 f"pre-trained model reads {self.token_spec.image_size} x "
+                                 f"{self.token_spec.image_size} frames")
+            self.env_kwargs = self.token_spec.env_kwargs()
         torch.manual_seed(self.seed)
         np.random.seed(self.seed)
         # The evaluation env doubles as the check that the env emits what the variant reads.
@@ -158,8 +162,11 @@ class Finetuner:
         space = self.eval_env.observation_space
         check_observation_space(variant, space, env_id)
         if pretrained_model is not None:
-            check_pretrained_config(variant, pretrained_model.config, pretrained_source or "")
-            check_atomic_shapes(pretrained_model.config, space, env_id)
+            info = getattr(pretrained_model, "pretrained_info", None)
+            check_pretrained_config(variant, pretrained_model.config, pretrained_source or "",
+                                    None if info is None else info.schedule)
+            if variant.needs_atomic:
+                self.token_spec.check_space(space, f"environment {env_id!r}")
         action_space = self.eval_env.action_space
         if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
             raise ValueError(f"{env_id!r} must have a 1-D Box action space, got {action_space}")
@@ -197,7 +204,7 @@ class Finetuner:
     def from_env(
         cls,
         env_id: str,
-        pretrained: str | Path | None = None,
+        pretrained: str | Path | PretrainedInfo | None = None,
         variant: str | None = None,
         preset: str | None = None,
         seed: int | None = None,
@@ -243,14 +250,8 @@ class Finetuner:
             check_episode_lengths(config, env_id)
             model, source = None, None
             if v.pretrained:
-                if pretrained is None:
-                    pretrained = v.weights  # the shipped weights made for the variant
-                if pretrained is None:
-                    raise ValueError(
-                        f"variant {v.name!r} needs a pre-trained DRP model (pretrained=PATH or a "
-                        f"shipped name); variant 'scratch' trains without one"
-                    )
-                model, source = load_pretrained_for(v, pretrained, device), str(pretrained)
+                info = read_weights(weights_to_load(v, pretrained))
+                model, source = load_weights(info, device), info.source
             elif v.random_init:  # no-pre: the DRP stack of the model preset, random weights
                 from drp_models.config import get_preset, preset_names
                 from drp_models.model import DRPModel
@@ -531,28 +532,25 @@ class Finetuner:
                 f"env_steps={self.env_steps}, updates={self.updates})")
 
 
-def load_pretrained_for(variant: Variant, pretrained: str | Path,
-                        device: torch.device | str | None = None) -> torch.nn.Module:
-    """Load a pre-trained DRP bundle after checking that it is one and that it fits ``variant``.
-
-    The config is read and checked first, so a mismatch fails before any weights are loaded."""
-    from drp_models.config import config_from_dict
-    from drp_models.pretrained import load_pretrained, read_pretrained_config
-
+def read_weights(pretrained: str | Path | PretrainedInfo) -> PretrainedInfo:
+    """The config of pre-trained weights (read once), with a clear error when ``pretrained`` is
+    not a DRP pre-trained folder or name."""
     try:
-        meta = read_pretrained_config(pretrained)
-        model_config = config_from_dict(meta["model"])
-    except (FileNotFoundError, json.JSONDecodeError, TypeError, KeyError) as err:
+        return read_pretrained(pretrained)
+    except (FileNotFoundError, TypeError, KeyError) as err:
         raise ValueError(f"{pretrained} is not a DRP pre-trained checkpoint: {err}") from err
     except ValueError as err:
         raise ValueError(f"{pretrained} is not a usable DRP pre-trained checkpoint: {err}"
                          ) from err
-    schedule = ((meta.get("extra") or {}).get("pretrain") or {}).get("schedule")
-    check_pretrained_config(variant, model_config, str(pretrained), schedule)
+
+
+def load_weights(info: PretrainedInfo, device: torch.device | str | None = None
+                 ) -> torch.nn.Module:
+    """The DRP bundle of ``info`` on ``device`` (its ``pretrained_info`` set)."""
     try:
-        return load_pretrained(pretrained, component="all", device=device or default_device())
+        return load_pretrained(info, component="all", device=device or default_device())
     except (FileNotFoundError, OSError, RuntimeError) as err:
-        raise ValueError(f"{pretrained} is not a DRP pre-trained checkpoint: {err}") from err
+        raise ValueError(f"{info.source} is not a DRP pre-trained checkpoint: {err}") from err
 
 
 def _crossed(before: int, after: int, every: int) -> bool:

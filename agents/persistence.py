@@ -161,15 +161,16 @@ def restore_run(ft: Finetuner, state: dict[str, Any], replay: ReplayBuffer | Non
     restore_rng_state(state["rng"])
 
 
-def _same_pretrained(stored: str | None, given: str | Path) -> bool:
+def _same_pretrained(stored: str | None, given: Any) -> bool:
+    """Whether ``given`` (a name, a path or a `PretrainedInfo`) names the run's weights."""
+    from drp_models.pretrained import read_pretrained
+
     if stored is None:
         return False
-    if str(stored) == str(given):
+    if str(stored) == str(getattr(given, "source", given)):
         return True
-    from drp_models.pretrained import resolve_pretrained
-
     try:
-        return resolve_pretrained(stored).resolve() == resolve_pretrained(given).resolve()
+        return read_pretrained(stored).folder.resolve() == read_pretrained(given).folder.resolve()
     except (FileNotFoundError, ValueError):
         return False
 
@@ -196,7 +197,8 @@ def resume_changes(
         problems.append(f"num_envs: run {ft.num_envs}, given {num_envs}")
     if (pretrained is not None and ft.variant.pretrained
             and not _same_pretrained(ft.pretrained_source, pretrained)):
-        problems.append(f"pretrained: run {ft.pretrained_source}, given {pretrained}")
+        given = getattr(pretrained, "source", pretrained)
+        problems.append(f"pretrained: run {ft.pretrained_source}, given {given}")
     overrides = dict(overrides or {})
     stored = ft.config.to_dict()
     if preset is not None:

@@ -20,7 +20,7 @@ field               stored as                      sampled as
 ``atomic_flow``     int8 [K, P, P, 2] + float32    float32 [B, T, K, P, P, 2]
                     scale per patch [K]
 ``atomic_coords``   float16 [K, 2]                 float32 [B, T, K, 2]
-``atomic_mask``     uint8 [K]                      float32 [B, T, K]
+``atomic_mask``     bool [K]                       bool [B, T, K]
 other Box keys      their dtype (floats: float32)  same
 ``action``          float32 [A]                    float32 [B, T, A]
 ``reward``          float32                        float32 [B, T]
@@ -239,7 +239,7 @@ class ReplayBuffer:
             elif key == COORDS_KEY:
                 specs[key] = _FieldSpec(shape, np.dtype(np.float16))
             elif key == MASK_KEY:
-                specs[key] = _FieldSpec(shape, np.dtype(np.uint8))
+                specs[key] = _FieldSpec(shape, np.dtype(bool))
             elif np.issubdtype(dtype, np.floating):
                 specs[key] = _FieldSpec(shape, np.dtype(np.float32))
             else:
@@ -281,7 +281,7 @@ class ReplayBuffer:
                 self._fields[key].write(row, codes)
                 self._fields[key + "_scale"].write(row, scale)
             elif key == MASK_KEY:
-                self._fields[key].write(row, np.rint(value).astype(np.uint8))
+                self._fields[key].write(row, value > 0.5)
             else:
                 self._fields[key].write(row, value)
         self._fields["action"].write(row, action)
@@ -341,7 +341,7 @@ class ReplayBuffer:
                     data = dequantize_flow(data, scale)
                 else:
                     batch[key + "_scale"] = scale
-            elif key in (COORDS_KEY, MASK_KEY):
+            elif key == COORDS_KEY:
                 data = data.astype(np.float32)
             batch[key] = data
         for key in ("action", "reward", "is_first", "is_terminal", "episode_step"):

@@ -38,10 +38,9 @@ import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import Tensor, nn
 
+from drp_envs.atomic import ATOMIC_KEYS, TokenSpec
 from drp_models.model import DRPModel
 from drp_models.pretrained import load_pretrained
-
-ATOMIC_KEYS = ("atomic_flow", "atomic_coords", "atomic_mask")
 
 
 class DRPFeaturesExtractor(BaseFeaturesExtractor):
@@ -115,7 +114,7 @@ class DRPFeaturesExtractor(BaseFeaturesExtractor):
         parts = [self.image_encoder(self._pixels(observations["pixels"]))]
         if self.dae is not None:
             flow, coords, mask = (observations[k].float()[:, None] for k in ATOMIC_KEYS)
-            parts.append(self.dae(flow, coords, mask).mat[:, 0])  # a^agg of a T=1 clip
+            parts.append(self.dae(flow, coords, mask > 0.5).mat[:, 0])  # a^agg of a T=1 clip
         return torch.cat(parts, dim=-1)
 
     def forward(self, observations: dict[str, Tensor]) -> Tensor:
@@ -134,12 +133,6 @@ def _check_space(space: gymnasium.spaces.Dict, cfg, use_agg: bool) -> None:
     shape = tuple(space["pixels"].shape)
     if shape not in ((s, s, c), (c, s, s)):
         raise ValueError(f"pixels have shape {shape}, the pre-trained encoder expects {(s, s, c)}")
-    if not use_agg:
-        return
-    missing = [k for k in ATOMIC_KEYS if k not in space.spaces]
-    if missing:
-        raise ValueError(f"a^agg needs atomic-action observations; the space lacks {missing}")
-    k, p = cfg.dae.num_points, cfg.dae.patch_size
-    flow = tuple(space["atomic_flow"].shape)
-    if flow != (k, p, p, 2):
-        raise ValueError(f"atomic_flow has shape {flow}, the pre-trained DAE wants {(k, p, p, 2)}")
+    if use_agg:
+        TokenSpec.from_model(cfg).check_space(space, "the observation space", "a^agg of the "
+                                              "pre-trained DAE", pixels=False)

@@ -3,9 +3,11 @@
 A :class:`Variant` says what the fine-tuning stack is built from: which pre-trained bundle (if
 any) and which of its config switches it must have, which parts keep their pre-trained weights,
 which projection bridges it to the ASDM, which losses train what, and what the environment must
-emit. :func:`check_pretrained_config` and :func:`check_observation_space` run before any
-training and raise ``ValueError`` naming what does not match. docs/variants.md says what each
-one removes and why.
+emit (the atomic-action tokens of the pre-trained model's :class:`drp_envs.atomic.TokenSpec`:
+``global-flow`` thus gets an environment in global mode). :func:`check_pretrained_config` and
+:func:`check_observation_space` run when a :class:`~agents.finetuner.Finetuner` is built and
+raise ``ValueError`` naming what does not match. docs/variants.md says what each one removes
+and why.
 
 =================  ====================  ========================================================
 name               paper                 what is built
@@ -37,7 +39,7 @@ from typing import Any
 
 from gymnasium import spaces
 
-ATOMIC_KEYS = ("atomic_flow", "atomic_coords", "atomic_mask")
+from drp_envs.atomic import ATOMIC_KEYS
 
 # The DAE switches of drp_models.config.DAEConfig and their values in a full DRP model.
 DAE_SWITCHES: dict[str, bool] = {
@@ -75,7 +77,6 @@ class Variant:
         freeze_stack_in_warmup: on Meta-World the pre-trained encoder and RSSM are not stepped
             during the warm-up updates (APV / IPV's ``enc_lr_type: no_pretrain``).
         needs_atomic: the environment must emit atomic-action observations.
-        env_kwargs: keyword arguments for ``gym.make`` (e.g. the global-flow extractor mode).
         weights: the shipped pre-trained weights made for this variant (a name for
             ``drp_models.load_pretrained``), used when no other weights are given.
     """
@@ -95,7 +96,6 @@ class Variant:
     z_grad: str | None = None
     freeze_stack_in_warmup: bool = False
     needs_atomic: bool = True
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
     weights: str | None = "drp-small-sim"
 
     @property
@@ -144,8 +144,7 @@ VARIANTS: dict[str, Variant] = {
         _dae_ablation("no-intra", "w/o Intra-Atten", use_intra=False),
         _dae_ablation("no-inter", "w/o Inter-Atten", use_inter=False),
         Variant("global-flow", "Global Flow: one whole-frame flow token per frame",
-                dae_switches={"global_flow": True}, env_kwargs={"atomic_mode": "global"},
-                weights="drp-small-sim-global-flow"),
+                dae_switches={"global_flow": True}, weights="drp-small-sim-global-flow"),
         Variant("mlp-adapter", "DRP MLP Projection: the Adapter replaced by an MLP projection",
                 adapter="mlp"),
     )
@@ -157,6 +156,23 @@ def get_variant(name: str) -> Variant:
     if name not in VARIANTS:
         raise ValueError(f"unknown variant {name!r}; valid variants: {', '.join(VARIANTS)}")
     return VARIANTS[name]
+
+
+def weights_to_load(variant: Variant, given: Any = None, shipped: bool = True) -> Any:
+    """The pre-trained weights ``variant`` starts from: ``given`` (a name, a path or what
+    ``drp_models.read_pretrained`` returned), else, with ``shipped``, the weights shipped for
+    it; None for a variant without pre-training. ``ValueError`` when it needs weights and has
+    none."""
+    if not variant.pretrained:
+        return None
+    choice = given if given is not None else (variant.weights if shipped else None)
+    if choice is None:
+        raise ValueError(
+            f"variant {variant.name!r} needs a pre-trained DRP model (--pretrained PATH, or "
+            "pretrained=PATH: a folder written by drp pretrain, or a shipped name); variant "
+            "'scratch' trains without one"
+        )
+    return choice
 
 
 def check_pretrained_config(variant: Variant, model_config: Any, source: str = "",
@@ -208,17 +224,3 @@ def check_observation_space(variant: Variant, space: Any, env_id: str = "") -> N
                 f"variant {variant.name!r} needs atomic-action observations but {name} lacks "
                 f"{missing}; use a DRP/* environment (they emit {list(ATOMIC_KEYS)})"
             )
-
-
-def check_atomic_shapes(model_config: Any, space: spaces.Dict, env_id: str = "") -> None:
-    """Raise ``ValueError`` if the env's K, P or image size differ from the pre-trained DAE's."""
-    name = f"environment {env_id!r}" if env_id else "the environment"
-    k, p = model_config.dae.num_points, model_config.dae.patch_size
-    s = model_config.image.image_size
-    flow = space.spaces["atomic_flow"].shape
-    pixels = space.spaces["pixels"].shape
-    if tuple(flow) != (k, p, p, 2) or tuple(pixels[:2]) != (s, s):
-        raise ValueError(
-            f"{name} emits atomic_flow {tuple(flow)} and pixels {tuple(pixels)}, the pre-trained "
-            f"model expects atomic_flow {(k, p, p, 2)} and pixels {(s, s, 3)}"
-        )

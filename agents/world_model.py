@@ -37,7 +37,8 @@ from torch import Tensor, nn
 from agents.adapter import Adapter, MLPProjection
 from agents.aggregation import BlockWindows, episode_blocks, sequence_blocks, steps_since_first
 from agents.config import FinetuneConfig
-from agents.variants import ATOMIC_KEYS, Variant
+from agents.variants import Variant
+from drp_envs.atomic import ATOMIC_KEYS
 from drp_models.config import ImageConfig, RSSMConfig
 from drp_models.context import ContextDecoder, ContextEncoder
 from drp_models.device import autocast, no_autocast
@@ -254,10 +255,15 @@ class WorldModel(nn.Module):
         return x
 
     def to_torch(self, batch: dict[str, Any]) -> dict[str, Tensor]:
-        """A replay batch (numpy) as tensors on the model's device."""
+        """A replay batch or a step's observations (numpy) as tensors on the model's device.
+
+        Here the mask becomes bool (the replay samples it so already; the environments emit
+        0/1 floats): what the DAE reads."""
         out = {}
         for key, value in batch.items():
             t = torch.as_tensor(value)
+            if key == "atomic_mask" and t.dtype != torch.bool:
+                t = t > 0.5
             out[key] = t.to(self.device, non_blocking=True)
         return out
 
@@ -392,7 +398,7 @@ class WorldModel(nn.Module):
                     is_first: Tensor) -> FilterState:
         """z_t ~ q(z_t | z_{t-1}, a^agg_{t-1}, o_t), s_t ~ q(s_t | s_{t-1}, a_{t-1}, z_t)
         (Algorithm 2 line 7) for a batch of environments: ``obs`` values [N, ...]."""
-        obs = {k: torch.as_tensor(v).to(self.device) for k, v in obs.items()}
+        obs = self.to_torch(obs)
         pixels = obs["pixels"]
         is_first = is_first.to(self.device).bool()
         z_feat = None

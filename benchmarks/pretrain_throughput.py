@@ -45,7 +45,7 @@ def synthetic_batch(cfg, batch_size: int, seq_len: int, device):
 
     g = torch.Generator().manual_seed(0)
     k, p, s = cfg.dae.num_points, cfg.dae.patch_size, cfg.image.image_size
-    mask = torch.ones(batch_size, seq_len, k)
+    mask = torch.ones(batch_size, seq_len, k, dtype=torch.bool)
     mask[:, 0] = 0.0
     is_first = torch.zeros(batch_size, seq_len, dtype=torch.bool)
     is_first[:, 0] = True

@@ -2,16 +2,9 @@
 
 A :class:`DRPEnv` composes a simulator backend (which renders frames and foreground masks) with
 the atomic-action extractor (which turns consecutive frames into flow patches at tracked
-keypoints). Observations follow DESIGN.md:
-
-=================  =========================  ===============================================
-key                dtype, shape               meaning
-=================  =========================  ===============================================
-``pixels``         uint8 [H, W, 3]            the frame o_t
-``atomic_flow``    float32 [K, P, P, 2]       flow o_{t-1} -> o_t around each point, in pixels
-``atomic_coords``  float32 [K, 2]             (x, y) of each point in o_{t-1}, in [0, 1]
-``atomic_mask``    float32 [K]                1 where the point is valid, else 0
-=================  =========================  ===============================================
+keypoints). Observations are ``pixels`` and the atomic-action tokens of the extractor's
+:class:`~drp_envs.atomic.TokenSpec` (the table of :mod:`drp_envs.atomic.spec`); the spaces are
+built from it.
 
 At reset there is no previous frame: flow and mask are zero.
 
@@ -63,19 +56,6 @@ class SimBackend(Protocol):
         """Advance one agent step: (frame, foreground, reward, terminated, truncated, info)."""
 
     def close(self) -> None: ...
-
-
-def observation_space(config: AtomicConfig) -> spaces.Dict:
-    """The Dict space of DESIGN.md's observation contract for an extractor configuration."""
-    k, p, s = config.tokens_per_frame, config.patch_size, config.image_size
-    return spaces.Dict(
-        {
-            "pixels": spaces.Box(0, 255, (s, s, 3), np.uint8),
-            "atomic_flow": spaces.Box(-float(s), float(s), (k, p, p, 2), np.float32),
-            "atomic_coords": spaces.Box(0.0, 1.0, (k, 2), np.float32),
-            "atomic_mask": spaces.Box(0.0, 1.0, (k,), np.float32),
-        }
-    )
 
 
 class DRPEnv(gym.Env):
@@ -139,7 +119,7 @@ class DRPEnv(gym.Env):
         self._motion = SimulatorMotion(backend) if atomic_source == "simulator" else None
         self.extractor = AtomicActionExtractor(self.atomic_config)
         self.action_space = backend.action_space
-        self.observation_space = observation_space(self.atomic_config)
+        self.observation_space = self.atomic_config.spec.observation_space()
         self._frame: np.ndarray | None = None
         self._foreground: np.ndarray | None = None
         self._closed = False

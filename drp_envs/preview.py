@@ -21,10 +21,8 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-from drp_envs.atomic import draw_keypoints
+from drp_envs.atomic import ATOMIC_KEYS, FRAME_KEYS, draw_keypoints
 from drp_envs.registration import ENV_IDS
-
-_TOKEN_KEYS = ("atomic_flow", "atomic_coords", "atomic_mask")
 
 
 class PreviewPaths(NamedTuple):
@@ -121,7 +119,7 @@ def write_preview(
     try:
         space = env.observation_space
         keys = set(space.spaces) if isinstance(space, gym.spaces.Dict) else set()
-        if not {"pixels", *_TOKEN_KEYS} <= keys:
+        if not set(FRAME_KEYS) <= keys:
             raise ValueError(
                 f"{env_id} is not a DRP environment (its observations hold no pixels and "
                 f"atomic-action tokens); DRP ids: {', '.join(ENV_IDS)}"
@@ -138,10 +136,10 @@ def write_preview(
         obs, _ = env.reset(seed=seed)
         env.action_space.seed(seed)
         prev = obs["pixels"]
-        pictures = [draw_keypoints(prev, {k: obs[k] for k in _TOKEN_KEYS}, scale=scale)]
+        pictures = [draw_keypoints(prev, {k: obs[k] for k in ATOMIC_KEYS}, scale=scale)]
         for _ in tqdm(range(episode_steps), desc="episode", disable=not progress):
             obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
-            pictures.append(draw_keypoints(prev, {k: obs[k] for k in _TOKEN_KEYS}, scale=scale))
+            pictures.append(draw_keypoints(prev, {k: obs[k] for k in ATOMIC_KEYS}, scale=scale))
             prev = obs["pixels"]
             if terminated or truncated:
                 break

@@ -119,43 +119,22 @@ class DualAttentionBlock(nn.Module):
         return z + self.mlp(self.norm_mlp(z))  # Eq. 19
 
 
-def check_atomic_inputs(cfg: DAEConfig, flow: Tensor, coords: Tensor, mask: Tensor,
-                        positioned: bool = False) -> None:
-    """Validate atomic-action shapes [B, T, K, P, P, 2], [B, T, K, 2], [B, T, K] against cfg."""
-    p = cfg.patch_size
-    if flow.dim() != 6 or tuple(flow.shape[3:]) != (p, p, 2):
-        raise ValueError(f"atomic_flow must be [B, T, K, {p}, {p}, 2], got {tuple(flow.shape)}")
-    b, t, k = flow.shape[:3]
-    if k != cfg.num_points:
-        hint = (" (global_flow: one token per frame, the whole flow field resized to P x P)"
-                if cfg.global_flow else "")
-        raise ValueError(f"expected K={cfg.num_points} atomic actions per frame{hint}, got K={k}")
-    if tuple(coords.shape) != (b, t, k, 2):
-        raise ValueError(f"atomic_coords must be [{b}, {t}, {k}, 2], got {tuple(coords.shape)}")
-    if tuple(mask.shape) != (b, t, k):
-        raise ValueError(f"atomic_mask must be [{b}, {t}, {k}], got {tuple(mask.shape)}")
-    if t > cfg.max_steps and not positioned:  # with explicit positions any length works
-        raise ValueError(f"clip length T={t} exceeds DAEConfig.max_steps={cfg.max_steps}")
-
-
 def clip_time(cfg: DAEConfig, batch: int, steps: int, positions: Tensor | None,
               segments: Tensor | None, device: torch.device) -> tuple[Tensor, Tensor]:
     """(temporal positions long [B, T], time_ok bool [B, T, T]) of a batch of clips.
 
-    By default a clip is one causal sequence with positions 0 .. T-1 (pre-training). With
-    ``segments`` (long [B, T], equal ids for the frames of one segment, e.g. one block of an
-    episode) frame t reads only the frames s <= t of its own segment, and ``positions`` (long
-    [B, T]) gives each frame's index in its segment; both must then be given."""
+    By default a clip is one causal sequence with positions 0 .. T-1 (pre-training), so T may
+    not exceed ``cfg.max_steps``. With ``segments`` (long [B, T], equal ids for the frames of
+    one segment, e.g. one block of an episode) frame t reads only the frames s <= t of its own
+    segment, and ``positions`` (long [B, T], each below ``cfg.max_steps``) gives each frame's
+    index in its segment; both must then be given."""
     if (positions is None) != (segments is None):
         raise ValueError("positions and segments must be given together")
     causal = torch.ones(steps, steps, dtype=torch.bool, device=device).tril()
     if positions is None:
+        if steps > cfg.max_steps:
+            raise ValueError(f"clip length T={steps} exceeds DAEConfig.max_steps={cfg.max_steps}")
         return torch.arange(steps, device=device).expand(batch, steps), causal[None]
-    if tuple(positions.shape) != (batch, steps) or tuple(segments.shape) != (batch, steps):
-        raise ValueError(f"positions and segments must be [{batch}, {steps}], got "
-                         f"{tuple(positions.shape)} and {tuple(segments.shape)}")
-    if int(positions.max()) >= cfg.max_steps or int(positions.min()) < 0:
-        raise ValueError(f"positions must lie in [0, {cfg.max_steps}) (DAEConfig.max_steps)")
     same = segments[:, :, None] == segments[:, None, :]
     return positions.long(), same & causal[None]
 
@@ -184,17 +163,14 @@ class DualAttentionEncoder(nn.Module):
     def forward(self, flow: Tensor, coords: Tensor, mask: Tensor,
                 visible: Tensor | None = None, positions: Tensor | None = None,
                 segments: Tensor | None = None) -> DAEOutput:
-        """flow [B, T, K, P, P, 2] (pixels), coords [B, T, K, 2], mask [B, T, K] (1 valid);
-        visible: optional bool [B, T, K], False for tokens hidden by the MAE; positions and
-        segments: optional long [B, T], see :func:`clip_time` (default: one causal clip)."""
-        check_atomic_inputs(self.cfg, flow, coords, mask, positions is not None)
+        """flow [B, T, K, P, P, 2] (pixels), coords [B, T, K, 2], mask bool [B, T, K] (True:
+        valid), as :class:`drp_envs.atomic.TokenSpec` describes them (checked where the data
+        enters, not here); visible: optional bool [B, T, K], False for tokens hidden by the
+        MAE; positions and segments: optional long [B, T], see :func:`clip_time` (default: one
+        causal clip)."""
         b, t, k = mask.shape
         positions, time_ok = clip_time(self.cfg, b, t, positions, segments, flow.device)
-        ok = mask > 0.5
-        if visible is not None:
-            if tuple(visible.shape) != (b, t, k):
-                raise ValueError(f"visible must be [{b}, {t}, {k}], got {tuple(visible.shape)}")
-            ok = ok & visible.bool()
+        ok = mask if visible is None else mask & visible
         dtype = self.patch_proj.weight.dtype
         flow = torch.where(ok[..., None, None, None], flow.to(dtype) / self.cfg.flow_scale, 0.0)
         tok = self.patch_proj(flow.reshape(b, t, k, -1))

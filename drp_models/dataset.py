@@ -25,10 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from drp_envs.atomic import AtomicConfig
+from drp_envs.atomic import FRAME_KEYS, AtomicConfig
 from drp_models.extract import META_FILE, SHARD_GLOB, SHARD_MEMBERS, extract_corpus
-
-FRAME_KEYS = ("pixels", "atomic_flow", "atomic_coords", "atomic_mask")
 
 
 def _mmap_npz_member(path: Path, archive: zipfile.ZipFile, name: str) -> np.ndarray | None:
@@ -85,6 +83,22 @@ def read_cache_config(cache_dir: str | Path) -> AtomicConfig:
     stored = json.loads(meta_path.read_text())["atomic_config"]
     known = {f.name for f in dataclasses.fields(AtomicConfig)}
     return AtomicConfig(**{k: v for k, v in stored.items() if k in known})
+
+
+def _as_tensors(parts: dict[str, list[np.ndarray]]) -> dict[str, torch.Tensor]:
+    """Windows of stored frames, stacked into the tensors a model reads: ``pixels`` uint8,
+    ``atomic_flow`` and ``atomic_coords`` float32, ``atomic_mask`` bool, and ``is_first`` (True
+    at each window's first step)."""
+    batch_size, steps = len(parts["pixels"]), len(parts["pixels"][0])
+    is_first = torch.zeros(batch_size, steps, dtype=torch.bool)
+    is_first[:, 0] = True
+    return {
+        "pixels": torch.from_numpy(np.stack(parts["pixels"])),
+        "atomic_flow": torch.from_numpy(np.stack(parts["atomic_flow"]).astype(np.float32)),
+        "atomic_coords": torch.from_numpy(np.stack(parts["atomic_coords"]).astype(np.float32)),
+        "atomic_mask": torch.from_numpy(np.stack(parts["atomic_mask"]).astype(bool)),
+        "is_first": is_first,
+    }
 
 
 class ClipSampler:
@@ -158,20 +172,9 @@ class ClipSampler:
         self._rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(rank,)))
 
     def _check_shapes(self, paths: list[Path]) -> None:
-        k, p, s = self.config.tokens_per_frame, self.config.patch_size, self.config.image_size
-        expected = {
-            "pixels": (s, s, 3),
-            "atomic_flow": (k, p, p, 2),
-            "atomic_coords": (k, 2),
-            "atomic_mask": (k,),
-        }
         for path, shard in zip(paths, self._shards, strict=True):
-            for key, shape in expected.items():
-                if shard[key].shape[1:] != shape:
-                    raise ValueError(
-                        f"{path.name}: {key} has frame shape {shard[key].shape[1:]}, "
-                        f"expected {shape} from {META_FILE}"
-                    )
+            self.config.spec.check_arrays(shard, lead=1, pixels=True,
+                                          where=f"{path.name} (against {META_FILE})")
 
     @property
     def num_videos(self) -> int:
@@ -196,6 +199,10 @@ class ClipSampler:
             )
         self._rng.bit_generator.state = state["bit_generator"]
 
+    def video_length(self, index: int) -> int:
+        """Frames of video ``index``."""
+        return int(self._index[index, 2])
+
     def video(self, index: int) -> dict[str, np.ndarray]:
         """All frames and tokens of video ``index`` (numpy, as stored)."""
         shard, offset, length = self._index[index]
@@ -206,7 +213,7 @@ class ClipSampler:
 
         Returns:
             ``pixels`` uint8 [B, T, S, S, 3], ``atomic_flow`` float32 [B, T, K, P, P, 2],
-            ``atomic_coords`` float32 [B, T, K, 2], ``atomic_mask`` float32 [B, T, K],
+            ``atomic_coords`` float32 [B, T, K, 2], ``atomic_mask`` bool [B, T, K],
             ``is_first`` bool [B, T] (True at t=0), ``label`` list of B labels (str or None),
             ``video_index`` int64 [B] and ``start`` int64 [B] (where each window was cut).
         """
@@ -221,18 +228,19 @@ class ClipSampler:
             shard, offset, _ = self._index[video]
             for key in FRAME_KEYS:
                 parts[key].append(self._shards[shard][key][offset + start : offset + start + t])
-        is_first = torch.zeros(batch_size, t, dtype=torch.bool)
-        is_first[:, 0] = True
         return {
-            "pixels": torch.from_numpy(np.stack(parts["pixels"])),
-            "atomic_flow": torch.from_numpy(np.stack(parts["atomic_flow"]).astype(np.float32)),
-            "atomic_coords": torch.from_numpy(np.stack(parts["atomic_coords"]).astype(np.float32)),
-            "atomic_mask": torch.from_numpy(np.stack(parts["atomic_mask"]).astype(np.float32)),
-            "is_first": is_first,
+            **_as_tensors(parts),
             "label": [self.labels[v] for v in videos],
             "video_index": torch.from_numpy(videos.astype(np.int64)),
             "start": torch.from_numpy(starts.astype(np.int64)),
         }
+
+    def window(self, index: int, start: int) -> dict[str, torch.Tensor]:
+        """The ``seq_len`` frames of video ``index`` from ``start``, as a batch of one clip
+        (the arrays of :meth:`sample`)."""
+        shard, offset, _ = self._index[index]
+        stop = offset + start + self.seq_len
+        return _as_tensors({k: [self._shards[shard][k][offset + start : stop]] for k in FRAME_KEYS})
 
     @classmethod
     def from_data(

@@ -18,7 +18,7 @@ A shard holds, for all its videos concatenated along the frame axis:
 member              dtype, shape                 meaning
 ==================  ===========================  ==========================================
 ``pixels``          uint8 [N, S, S, 3]           the frames
-``atomic_flow``     float16 [N, K, P, P, 2]      flow patches (pixels), see DESIGN.md
+``atomic_flow``     float16 [N, K, P, P, 2]      flow patches (pixels), drp_envs.atomic.spec
 ``atomic_coords``   float32 [N, K, 2]            point positions in [0, 1]
 ``atomic_mask``     uint8 [N, K]                 1 where a token is valid
 ``offsets``         int64 [V]                    first frame of each video
@@ -258,12 +258,10 @@ def _tokens(
         "atomic_coords": np.asarray(tokens["atomic_coords"], dtype=np.float32),
         "atomic_mask": (np.asarray(tokens["atomic_mask"]) > 0.5).astype(np.uint8),
     }
-    config = extractor.config
-    k, p, t = config.tokens_per_frame, config.patch_size, len(frames)
-    expected = {"atomic_flow": (t, k, p, p, 2), "atomic_coords": (t, k, 2), "atomic_mask": (t, k)}
-    for key, shape in expected.items():
-        if out[key].shape != shape:
-            raise ValueError(f"extract_clip gave {key} of shape {out[key].shape}, expected {shape}")
+    extractor.config.spec.check_arrays(out, lead=1, where="extract_clip")
+    if len(out["atomic_flow"]) != len(frames):
+        raise ValueError(f"extract_clip gave {len(out['atomic_flow'])} steps for "
+                         f"{len(frames)} frames")
     return out
 
 
@@ -290,13 +288,7 @@ def _write_member(archive: zipfile.ZipFile, name: str, parts: list[np.ndarray], 
 
 def _save_shard(path: Path, videos: list[dict], config: AtomicConfig) -> int:
     """Write the shard atomically: an uncompressed npz whose members can be memory-mapped."""
-    k, p, s = config.tokens_per_frame, config.patch_size, config.image_size
-    frame_shapes = {
-        "pixels": (s, s, 3),
-        "atomic_flow": (k, p, p, 2),
-        "atomic_coords": (k, 2),
-        "atomic_mask": (k,),
-    }
+    frame_shapes = config.spec.shapes(pixels=True)
     lengths = np.array([len(v["pixels"]) for v in videos], dtype=np.int64)
     total = int(lengths.sum())
     small = {

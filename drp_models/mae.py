@@ -16,16 +16,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from drp_envs.atomic import ATOMIC_KEYS
 from drp_models.config import DAEConfig
-from drp_models.dae import (
-    CoordinateEmbedding,
-    DualAttentionBlock,
-    DualAttentionEncoder,
-    check_atomic_inputs,
-    clip_time,
-)
-
-ATOMIC_KEYS = ("atomic_flow", "atomic_coords", "atomic_mask")
+from drp_models.dae import CoordinateEmbedding, DualAttentionBlock, DualAttentionEncoder, clip_time
 
 
 def atomic_inputs(batch: dict) -> tuple[Tensor, Tensor, Tensor]:
@@ -89,22 +82,21 @@ class MotionMAE(nn.Module):
         self.dec_norm = nn.LayerNorm(dd)
         self.dec_out = nn.Linear(dd, cfg.patch_numel)
 
-    def sample_mask(self, mask: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """Which valid tokens to hide: bool [B, T, K] from atomic_mask [B, T, K]."""
-        valid = mask > 0.5
+    def sample_mask(self, valid: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """Which valid tokens to hide: bool [B, T, K] from atomic_mask bool [B, T, K]."""
         if valid.shape[-1] == 1:  # one token per frame: mask over the frames of each clip
             return random_token_mask(valid[..., 0], self.cfg.mask_ratio, generator)[..., None]
         return random_token_mask(valid, self.cfg.mask_ratio, generator)
 
-    def reconstruct(self, flow: Tensor, coords: Tensor, mask: Tensor, masked: Tensor,
+    def reconstruct(self, flow: Tensor, coords: Tensor, valid: Tensor, masked: Tensor,
                     positions: Tensor | None = None, segments: Tensor | None = None) -> Tensor:
-        """Predicted patches [B, T, K, P, P, 2] (flow / flow_scale units), ``masked`` hidden.
+        """Predicted patches [B, T, K, P, P, 2] (flow / flow_scale units), ``masked`` hidden;
+        ``valid`` is the bool atomic_mask.
 
         ``positions`` / ``segments``: the clip's time structure (``dae.clip_time``)."""
-        valid = mask > 0.5
-        out = self.encoder(flow, coords, mask, visible=~masked, positions=positions,
+        out = self.encoder(flow, coords, valid, visible=~masked, positions=positions,
                            segments=segments)
-        b, t, k = mask.shape
+        b, t, k = valid.shape
         positions, time_ok = clip_time(self.cfg, b, t, positions, segments, flow.device)
         tok = self.dec_in(out.tokens)
         tok = torch.where(masked[..., None], self.mask_token.to(tok.dtype), tok)
@@ -123,13 +115,12 @@ class MotionMAE(nn.Module):
     def loss(self, batch: dict, generator: torch.Generator | None = None,
              positions: Tensor | None = None, segments: Tensor | None = None
              ) -> tuple[Tensor, dict[str, float]]:
-        """L_MAE (Eq. 5) on a batch with atomic_flow / atomic_coords / atomic_mask [B, T, ...]
-        (``positions`` / ``segments``: the clips' time structure, see ``dae.clip_time``)."""
-        flow, coords, mask = atomic_inputs(batch)
-        check_atomic_inputs(self.cfg, flow, coords, mask, positions is not None)
-        masked = self.sample_mask(mask, generator)
-        pred = self.reconstruct(flow, coords, mask, masked, positions, segments)
-        valid = mask > 0.5
+        """L_MAE (Eq. 5) on a batch with atomic_flow / atomic_coords / atomic_mask (bool)
+        [B, T, ...] (``positions`` / ``segments``: the clips' time structure, see
+        ``dae.clip_time``)."""
+        flow, coords, valid = atomic_inputs(batch)
+        masked = self.sample_mask(valid, generator)
+        pred = self.reconstruct(flow, coords, valid, masked, positions, segments)
         target = torch.where(valid[..., None, None, None], flow.float() / self.cfg.flow_scale, 0.0)
         loss = mae_loss(pred, target, masked)
         n_valid = valid.sum().item()

@@ -218,21 +218,6 @@ def _pick_device(cfg: PretrainConfig, ctx: _Dist) -> torch.device:
     return device
 
 
-def atomic_config_for(model_cfg: ModelConfig, **overrides: Any):
-    """The atomic-action extraction settings the model's DAE expects (K, P, image size, mode)."""
-    from drp_envs.atomic import AtomicConfig
-
-    dae = model_cfg.dae
-    kwargs = {
-        "num_points": 16 if dae.global_flow else dae.num_points,
-        "patch_size": dae.patch_size,
-        "image_size": model_cfg.image.image_size,
-        "mode": "global" if dae.global_flow else "local",
-    }
-    kwargs.update(overrides)
-    return AtomicConfig(**kwargs)
-
-
 def _is_cache(path: Path) -> bool:
     from drp_models.extract import META_FILE
 
@@ -240,22 +225,10 @@ def _is_cache(path: Path) -> bool:
 
 
 def _check_data_fits_model(atomic: Any, model_cfg: ModelConfig, where: Path) -> None:
-    """Refuse an atomic-action cache whose shapes the model cannot read."""
-    dae = model_cfg.dae
-    wanted = {
-        "tokens per frame": dae.num_points,
-        "patch size": dae.patch_size,
-        "image size": model_cfg.image.image_size,
-        "mode": "global" if dae.global_flow else "local",
-    }
-    found = {
-        "tokens per frame": atomic.tokens_per_frame,
-        "patch size": atomic.patch_size,
-        "image size": atomic.image_size,
-        "mode": atomic.mode,
-    }
-    diffs = [f"{k}: cache {found[k]!r} vs model {wanted[k]!r}" for k in wanted
-             if wanted[k] != found[k]]
+    """Refuse an atomic-action cache whose tokens the model cannot read."""
+    from drp_envs.atomic import TokenSpec
+
+    diffs = atomic.spec.differences(TokenSpec.from_model(model_cfg), ("cache", "model"))
     if diffs:
         raise ValueError(f"atomic-action cache {where} does not fit the model: " + "; ".join(diffs)
                          + " (extract again with matching --num-points/--patch-size/--mode)")
@@ -263,6 +236,7 @@ def _check_data_fits_model(atomic: Any, model_cfg: ModelConfig, where: Path) -> 
 
 def _open_sampler(cfg: PretrainConfig, model_cfg: ModelConfig, logdir: Path, ctx: _Dist):
     """Line 2 of Algorithm 1: the unlabeled video dataset D, as a clip sampler over its cache."""
+    from drp_envs.atomic import TokenSpec
     from drp_models.dataset import ClipSampler
     from drp_models.extract import extract_corpus
 
@@ -276,7 +250,7 @@ def _open_sampler(cfg: PretrainConfig, model_cfg: ModelConfig, logdir: Path, ctx
     else:
         cache = Path(cfg.cache_dir) if cfg.cache_dir else logdir.parent / f"{logdir.name}-atomic"
         if ctx.rank == 0:  # one extraction; finished shards are never rebuilt
-            extract_corpus(data, cache, config=atomic_config_for(model_cfg),
+            extract_corpus(data, cache, config=TokenSpec.from_model(model_cfg).atomic_config(),
                            min_frames=cfg.seq_len, seed=cfg.seed, progress=cfg.progress)
         if ctx.enabled:
             dist.barrier()

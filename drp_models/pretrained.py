@@ -12,11 +12,17 @@ A pre-trained folder holds::
 folder shipped inside the package (``drp_models/weights/<name>/``). The model is rebuilt from the
 config and the tensors must match it exactly: otherwise a `PretrainedMismatchError` lists what
 differs (missing / unexpected tensors, shape mismatches, config fields).
+
+`read_pretrained` finds the folder and reads its config once, as a `PretrainedInfo` (the model
+config, the training record in ``extra``); `load_pretrained` takes one as well as a name, and
+the module it returns carries it as ``pretrained_info``, so a caller that needs the config, the
+pre-training schedule or the atomic-action settings reads them there.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +46,33 @@ COMPONENTS = ("all", "dae", "mae", "dynamics")
 
 class PretrainedMismatchError(ValueError):
     """A weights file does not fit the model its config (or the caller) asks for."""
+
+
+@dataclass(frozen=True)
+class PretrainedInfo:
+    """What a pre-trained folder says about its model (its config.json, read once).
+
+    Attributes:
+        folder: the folder holding model.safetensors and config.json.
+        source: the name or path it was asked for by.
+        meta: the whole config.json (``"model"``, ``"extra"``, format and version).
+        config: the model config, built from ``meta["model"]``.
+    """
+
+    folder: Path
+    source: str
+    meta: dict[str, Any]
+    config: ModelConfig
+
+    @property
+    def extra(self) -> dict[str, Any]:
+        """What the writer recorded beside the model (atomic config, steps, pre-training)."""
+        return self.meta.get("extra") or {}
+
+    @property
+    def schedule(self) -> str | None:
+        """The pre-training schedule of the weights, when the folder records it."""
+        return (self.extra.get("pretrain") or {}).get("schedule")
 
 
 def shipped_names() -> list[str]:
@@ -144,8 +177,11 @@ def save_pretrained(
     return directory
 
 
-def read_pretrained_config(name_or_path: str | Path) -> dict[str, Any]:
-    """The config.json of a pre-trained folder (``"model"`` and ``"extra"``), checked for format."""
+def read_pretrained(name_or_path: str | Path | PretrainedInfo) -> PretrainedInfo:
+    """Find a pre-trained folder and read its config.json, checked for format; the model config
+    in it must fit this code's `ModelConfig` (else `PretrainedMismatchError`)."""
+    if isinstance(name_or_path, PretrainedInfo):
+        return name_or_path
     folder = resolve_pretrained(name_or_path)
     path = folder / CONFIG_FILE
     if not path.is_file():
@@ -156,7 +192,12 @@ def read_pretrained_config(name_or_path: str | Path) -> dict[str, Any]:
         raise ValueError(f"{path} is not valid JSON: {err}") from err
     if not isinstance(meta, dict) or meta.get("format") != FORMAT or "model" not in meta:
         raise ValueError(f"{path} is not a DRP pre-trained config (expected format {FORMAT!r})")
-    return meta
+    try:
+        config = config_from_dict(meta["model"])
+    except (ValueError, TypeError) as err:
+        raise PretrainedMismatchError(
+            f"{path}: model config does not match this code's ModelConfig: {err}") from err
+    return PretrainedInfo(folder, str(name_or_path), meta, config)
 
 
 def _read_weights(weights: Path, metadata_only: bool = False) -> Any:
@@ -174,7 +215,7 @@ def _read_weights(weights: Path, metadata_only: bool = False) -> Any:
 
 
 def load_pretrained(
-    name_or_path: str | Path,
+    name_or_path: str | Path | PretrainedInfo,
     component: str = "all",
     device: str | torch.device | None = None,
     expected: ModelConfig | None = None,
@@ -182,37 +223,32 @@ def load_pretrained(
     """Load pre-trained weights.
 
     Args:
-        name_or_path: a folder written by `save_pretrained` (or its model.safetensors), or a
-            shipped name (see `shipped_names`).
+        name_or_path: a folder written by `save_pretrained` (or its model.safetensors), a
+            shipped name (see `shipped_names`), or what `read_pretrained` returned for one.
         component: "all" -> the DRPModel; "dae" -> its DualAttentionEncoder; "mae" -> the
             MotionMAE (encoder + MAE decoder); "dynamics" -> the LatentDynamicsModel.
         device: where to put it (default: `default_device()`).
         expected: if given, the stored model config must equal it (else the differing fields are
             listed in the error).
 
-    Returns the module in eval mode (call ``.train()`` to fine-tune it).
+    Returns the module in eval mode (call ``.train()`` to fine-tune it), with the folder's
+    `PretrainedInfo` as its ``pretrained_info`` attribute.
     Raises PretrainedMismatchError when the file does not fit the model its config describes.
     """
     from drp_models.model import DRPModel
 
     if component not in COMPONENTS:
         raise ValueError(f"component must be one of {COMPONENTS}, got {component!r}")
-    folder = resolve_pretrained(name_or_path)
-    meta = read_pretrained_config(folder)
+    info = read_pretrained(name_or_path)
+    folder, cfg = info.folder, info.config
     weights = folder / WEIGHTS_FILE
     problems = []
     stored = _read_weights(weights, metadata_only=True)
     if stored is not None:
-        diffs = config_differences(meta["model"], json.loads(stored))
+        diffs = config_differences(info.meta["model"], json.loads(stored))
         if diffs:
             problems.append(f"{CONFIG_FILE} and {WEIGHTS_FILE} disagree on config fields "
                             f"(config.json != weights): " + "; ".join(diffs))
-    try:
-        cfg = config_from_dict(meta["model"])
-    except (ValueError, TypeError) as err:
-        raise PretrainedMismatchError(
-            f"{folder / CONFIG_FILE}: model config does not match this code's ModelConfig: {err}"
-        ) from err
     if expected is not None:
         diffs = config_differences(config_to_dict(expected), config_to_dict(cfg))
         if diffs:
@@ -229,10 +265,8 @@ def load_pretrained(
     model.load_state_dict(tensors, strict=True)
     model.to(torch.device(device) if device is not None else default_device())
     model.eval()
-    if component == "dae":
-        return model.mae.encoder
-    if component == "mae":
-        return model.mae
-    if component == "dynamics":
-        return model.dynamics
-    return model
+    parts = {"all": model, "dae": model.mae.encoder, "mae": model.mae,
+             "dynamics": model.dynamics}
+    module = parts[component]
+    module.pretrained_info = info
+    return module

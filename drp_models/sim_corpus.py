@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from drp_envs.image_size import check_image_size
 from drp_models.video_io import write_video
 
 EVALUATION_TARGETS = (  # never rendered into the pre-training corpus
@@ -299,10 +300,10 @@ def render_corpus(
     """
     sources = tuple(sources)
     _check_sources(sources)
+    check_image_size(image_size)
     for name, value, low in (
         ("videos_per_source", videos_per_source, 1),
         ("frames", frames, 2),
-        ("image_size", image_size, 8),
         ("workers", workers, 1),
     ):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:

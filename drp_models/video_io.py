@@ -18,6 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from drp_envs.image_size import check_image_size
+
 VIDEO_EXTENSIONS = (".mp4", ".webm", ".avi", ".mkv", ".mov")
 FRAME_EXTENSIONS = (".jpg", ".jpeg", ".png")
 # Codec (FourCC) written for each extension; every one is checked to round-trip in the tests.
@@ -35,11 +37,6 @@ def squash(frame: np.ndarray, image_size: int) -> np.ndarray:
     return cv2.resize(frame, (image_size, image_size), interpolation=cv2.INTER_AREA)
 
 
-def _check_image_size(image_size: int) -> None:
-    if not isinstance(image_size, int | np.integer) or image_size < 1:
-        raise ValueError(f"image_size must be a positive int, got {image_size!r}")
-
-
 def read_video(path: str | Path, image_size: int = 64, max_frames: int | None = None) -> np.ndarray:
     """Decode a video file into RGB frames squashed to ``image_size``.
 
@@ -54,7 +51,7 @@ def read_video(path: str | Path, image_size: int = 64, max_frames: int | None = 
     Raises:
         VideoReadError: the file is missing, cannot be opened or decodes to no frames.
     """
-    _check_image_size(image_size)
+    check_image_size(image_size)
     path = Path(path)
     if not path.is_file():
         raise VideoReadError(f"video file not found: {path}")
@@ -148,7 +145,7 @@ def read_frames_dir(
     Raises:
         VideoReadError: the folder is missing, holds no images, or an image cannot be decoded.
     """
-    _check_image_size(image_size)
+    check_image_size(image_size)
     directory = Path(directory)
     if not directory.is_dir():
         raise VideoReadError(f"frame folder not found: {directory}")

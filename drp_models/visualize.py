@@ -26,6 +26,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from drp_envs.atomic import ATOMIC_KEYS, FRAME_KEYS, TokenSpec  # noqa: E402
 from drp_models.atomic_write import atomic_write  # noqa: E402
 from drp_models.command_errors import report, user_error_message  # noqa: E402
 from drp_models.dataset import ClipSampler  # noqa: E402
@@ -33,7 +34,6 @@ from drp_models.device import default_device  # noqa: E402
 from drp_models.model import DRPModel  # noqa: E402
 from drp_models.networks import postprocess  # noqa: E402
 
-FRAME_KEYS = ("pixels", "atomic_flow", "atomic_coords", "atomic_mask", "is_first")
 CACHE_DIR = "atomic-cache"  # inside the output folder: where raw videos are extracted
 
 
@@ -45,7 +45,7 @@ def _save_png(fig: plt.Figure, out_png: Path) -> Path:
 
 
 def _to_device(batch: dict, device: torch.device) -> dict:
-    return {k: batch[k].to(device) for k in FRAME_KEYS}
+    return {k: batch[k].to(device) for k in (*FRAME_KEYS, "is_first")}
 
 
 def _agg_or_none(model: DRPModel, batch: dict) -> torch.Tensor | None:
@@ -144,13 +144,10 @@ def clip_motion_features(
     for label in wanted:
         videos = [i for i, lab in enumerate(sampler.labels) if lab == label]
         for _ in range(clips_per_label):
-            video = sampler.video(int(rng.choice(videos)))
-            start = int(rng.integers(video["pixels"].shape[0] - t + 1))
-            clip = {
-                k: torch.from_numpy(np.array(video[k][start : start + t], np.float32))[None]
-                for k in ("atomic_flow", "atomic_coords", "atomic_mask")
-            }
-            a_agg = model.mae.aggregate({k: v.to(device) for k, v in clip.items()})
+            index = int(rng.choice(videos))
+            start = int(rng.integers(sampler.video_length(index) - t + 1))
+            clip = sampler.window(index, start)
+            a_agg = model.mae.aggregate({k: clip[k].to(device) for k in ATOMIC_KEYS})
             feats.append(a_agg[0, 1:].mean(0).cpu().numpy())
             out_labels.append(label)
     return np.stack(feats), out_labels
@@ -203,20 +200,18 @@ def visualize(
     ``out_dir/atomic-cache``). Bad arguments raise ValueError / FileNotFoundError before any
     work."""
     from drp_models.device_arg import parse_device
-    from drp_models.pretrained import load_pretrained, resolve_pretrained
+    from drp_models.pretrained import load_pretrained, read_pretrained
 
     out = Path(out_dir)
     _check_arguments(out, data, num_clips, context_steps, clips_per_label, seq_len)
     device = parse_device(device) if device is not None else default_device()
-    resolve_pretrained(checkpoint)
-    model = load_pretrained(checkpoint, device=device)
+    info = read_pretrained(checkpoint)  # an unknown name fails before any extraction
     cache = Path(cache_dir) if cache_dir is not None else out / CACHE_DIR
     sampler = ClipSampler.from_data(data, cache_dir=cache, seq_len=seq_len, seed=seed)
-    if sampler.config.tokens_per_frame != model.config.dae.num_points:
-        raise ValueError(
-            f"the clips carry {sampler.config.tokens_per_frame} tokens per frame but the model "
-            f"expects {model.config.dae.num_points}"
-        )
+    diffs = sampler.config.spec.differences(TokenSpec.from_model(info.config), ("clips", "model"))
+    if diffs:
+        raise ValueError(f"the clips of {data} do not fit the model: " + "; ".join(diffs))
+    model = load_pretrained(info, device=device)
     labelled = any(lab is not None for lab in sampler.labels)
     if labels is not None:
         _wanted_labels(sampler, labels)  # a typo fails before any figure is drawn

@@ -5,6 +5,7 @@ import dataclasses
 import pytest
 import torch
 
+from drp_envs.atomic import TokenSpec
 from drp_models.config import DAEConfig, get_preset
 from drp_models.dae import DualAttentionEncoder
 from drp_models.mae import MotionMAE, mae_loss, random_token_mask
@@ -15,7 +16,7 @@ B, T, K, P = 2, 5, SMALL.num_points, SMALL.patch_size
 
 def _batch(seed: int = 0, b: int = B, t: int = T, k: int = K) -> dict:
     g = torch.Generator().manual_seed(seed)
-    mask = (torch.rand(b, t, k, generator=g) > 0.3).float()
+    mask = torch.rand(b, t, k, generator=g) > 0.3
     mask[:, 0] = 0.0  # reset step: no previous frame, no valid atomic action
     return {
         "atomic_flow": torch.randn(b, t, k, P, P, 2, generator=g),
@@ -214,15 +215,19 @@ def test_global_flow_switch_has_one_token_per_frame():
     loss, metrics = mae.loss(batch, torch.Generator().manual_seed(0))
     assert torch.isfinite(loss) and metrics["mae_masked"] > 0  # frames masked over the clip
     assert mae.aggregate(batch).shape == (B, 6, cfg.dim)
-    with pytest.raises(ValueError, match="global_flow"):
-        mae.aggregate(_batch(k=16))
+    spec = TokenSpec.from_model(cfg)  # what data entering the model is checked against
+    assert (spec.tokens_per_frame, spec.mode) == (1, "global")
+    spec.check_arrays(batch, lead=2)
+    with pytest.raises(ValueError, match="global mode: one token per frame"):
+        spec.check_arrays(_batch(k=16), lead=2)
 
 
 def test_bad_inputs_raise():
     enc = _encoder()
     batch = _batch()
     with pytest.raises(ValueError, match="atomic_flow"):
-        enc(batch["atomic_flow"][..., :8, :, :], batch["atomic_coords"], batch["atomic_mask"])
+        TokenSpec.from_model(SMALL).check_arrays(
+            {**batch, "atomic_flow": batch["atomic_flow"][..., :8, :, :]}, lead=2)
     with pytest.raises(ValueError, match="max_steps"):
         long = _batch(t=SMALL.max_steps + 1, b=1)
         _run(enc, long)

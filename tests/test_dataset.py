@@ -56,7 +56,7 @@ def test_batch_shapes_and_dtypes(cache):
         "pixels": ((b, t, s, s, 3), torch.uint8),
         "atomic_flow": ((b, t, k, p, p, 2), torch.float32),
         "atomic_coords": ((b, t, k, 2), torch.float32),
-        "atomic_mask": ((b, t, k), torch.float32),
+        "atomic_mask": ((b, t, k), torch.bool),
         "is_first": ((b, t), torch.bool),
     }
     for key, (shape, dtype) in expected.items():

@@ -21,13 +21,13 @@ def token_stream(lengths, k=16, p=16, seed=0):
     """Atomic tokens of consecutive episodes: dict of [1, L, ...] tensors + is_first/step."""
     rng = np.random.default_rng(seed)
     total = sum(lengths)
-    mask = (rng.uniform(size=(1, total, k)) > 0.2).astype(np.float32)
+    mask = rng.uniform(size=(1, total, k)) > 0.2  # bool, as the model reads it
     first = np.zeros((1, total), bool)
     step = np.zeros((1, total), np.int64)
     at = 0
     for n in lengths:
         first[0, at] = True
-        mask[0, at] = 0.0  # a reset step has no previous frame
+        mask[0, at] = False  # a reset step has no previous frame
         step[0, at:at + n] = np.arange(n)
         at += n
     out = {"atomic_flow": rng.normal(size=(1, total, k, p, p, 2)).astype(np.float32),

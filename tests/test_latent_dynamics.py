@@ -25,7 +25,7 @@ def synthetic_clips(b: int = 2, t: int = 4, k: int = 16, p: int = 16, seed: int 
     vel = torch.randn(b, 2, generator=g) * 2.0
     flow = vel[:, None, None, None, None, :].expand(b, t, k, p, p, 2)
     flow = flow + 0.05 * torch.randn(b, t, k, p, p, 2, generator=g)
-    mask = (torch.rand(b, t, k, generator=g) > 0.25).float()
+    mask = torch.rand(b, t, k, generator=g) > 0.25
     mask[:, 0] = 0.0
     pixels = torch.zeros(b, t, 64, 64, 3, dtype=torch.uint8)
     start = torch.randint(10, 40, (b, 2), generator=g)

@@ -33,7 +33,7 @@ def tiny_config(dim: int = 32) -> ModelConfig:
 
 def make_batch(seed: int = 0) -> dict:
     g = torch.Generator().manual_seed(seed)
-    mask = torch.ones(B, T, K)
+    mask = torch.ones(B, T, K, dtype=torch.bool)
     mask[:, 0] = 0.0  # no motion before the first frame
     is_first = torch.zeros(B, T, dtype=torch.bool)
     is_first[:, 0] = True
@@ -153,7 +153,7 @@ def test_shipped_weights_load_by_name_and_run():
     batch = {
         "atomic_flow": torch.randn(b, t, k, p, p, 2, generator=g),
         "atomic_coords": torch.rand(b, t, k, 2, generator=g),
-        "atomic_mask": torch.ones(b, t, k),
+        "atomic_mask": torch.ones(b, t, k, dtype=torch.bool),
     }
     with torch.no_grad():
         a_agg = model.aggregate(batch)

@@ -56,7 +56,7 @@ def test_sample_shapes_and_dtypes():
         "pixels": (np.uint8, (5, 10, 16, 16, 3)),
         "atomic_flow": (np.float32, (5, 10, 4, 8, 8, 2)),
         "atomic_coords": (np.float32, (5, 10, 4, 2)),
-        "atomic_mask": (np.float32, (5, 10, 4)),
+        "atomic_mask": (np.bool_, (5, 10, 4)),
         "action": (np.float32, (5, 10, 3)),
         "reward": (np.float32, (5, 10)),
         "is_first": (np.bool_, (5, 10)),

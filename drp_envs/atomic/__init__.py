@@ -8,6 +8,7 @@ clips)::
     tokens = ext.reset(frame, foreground=mask_or_None, seed=episode_seed)
     tokens = ext.step(frame, foreground=mask_or_None)
     clip = extract_clip(frames, foreground=None, config=ext.config, seed=0)  # leading T axis
+    ext.config.spec  # TokenSpec: the keys and shapes of the tokens (spec.py)
     # (videos: points tracked forward and backward through the whole clip, see clip.py)
 """
 
@@ -15,7 +16,6 @@ from drp_envs.atomic.clip import ClipTracks, track_clip
 from drp_envs.atomic.config import AtomicConfig
 from drp_envs.atomic.draw import draw_clip, draw_keypoints
 from drp_envs.atomic.extractor import (
-    ATOMIC_KEYS,
     AtomicActionExtractor,
     check_foreground,
     check_frame,
@@ -26,10 +26,12 @@ from drp_envs.atomic.extractor import (
 )
 from drp_envs.atomic.flow import DISFlow, FlowEstimator
 from drp_envs.atomic.foreground import Foreground, MotionForeground
+from drp_envs.atomic.spec import ATOMIC_KEYS, FRAME_KEYS, TokenSpec
 from drp_envs.atomic.tracker import FlowTracker, LKTracker, PointTracker, make_tracker
 
 __all__ = [
     "ATOMIC_KEYS",
+    "FRAME_KEYS",
     "AtomicActionExtractor",
     "AtomicConfig",
     "ClipTracks",
@@ -40,6 +42,7 @@ __all__ = [
     "LKTracker",
     "MotionForeground",
     "PointTracker",
+    "TokenSpec",
     "check_foreground",
     "check_frame",
     "clip_tracks",

@@ -5,7 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-MODES = ("local", "global")
+from drp_envs.atomic.spec import MODES, TokenSpec
+from drp_envs.image_size import check_image_size
+
 TRACKERS = ("lk", "flow")
 CLIP_TRACKING = ("bidirectional", "online")
 
@@ -31,7 +33,8 @@ class AtomicConfig:
     "Global Flow" ablation emits one token per frame.
 
     Attributes:
-        num_points: K, the number of tracked keypoints (Table 5: 16).
+        num_points: the number of tracked keypoints, K in local mode (Table 5: 16); global
+            mode tracks none and has one token per frame.
         patch_size: P, the side of each square flow patch (Table 5: 16).
         image_size: side of the square RGB frames (Table 5: 64).
         mode: ``"local"`` (K patches around tracked points, the method) or ``"global"`` (the
@@ -121,7 +124,7 @@ class AtomicConfig:
     def __post_init__(self) -> None:
         _check_int("num_points", self.num_points, 1)
         _check_int("patch_size", self.patch_size, 1)
-        _check_int("image_size", self.image_size, 8)
+        check_image_size(self.image_size, "AtomicConfig.image_size")
         if self.patch_size > self.image_size:
             raise ValueError(
                 f"AtomicConfig.patch_size ({self.patch_size}) must not exceed image_size "
@@ -174,3 +177,8 @@ class AtomicConfig:
     def tokens_per_frame(self) -> int:
         """Length of the token axis: ``num_points`` in local mode, 1 in global mode."""
         return 1 if self.mode == "global" else self.num_points
+
+    @property
+    def spec(self) -> TokenSpec:
+        """The tokens this configuration makes (keys, shapes)."""
+        return TokenSpec.from_atomic(self)

@@ -4,7 +4,8 @@ One extractor serves the live environments (:meth:`AtomicActionExtractor.reset` 
 :meth:`AtomicActionExtractor.step`) and the offline video pipeline (:func:`extract_clip`, the
 same loop over a clip), so a patch from a video and one from an environment are made alike.
 
-The tokens of step t describe the motion o_{t-1} -> o_t (DESIGN.md, "Atomic actions"):
+The tokens of step t describe the motion o_{t-1} -> o_t (the contract of
+:mod:`drp_envs.atomic.spec`):
 
 - ``atomic_flow`` float32 [K, P, P, 2]: the flow (dx, dy) in pixels, clipped to
   [-image_size, image_size], in the P x P window centred on each point's position in o_{t-1}
@@ -28,23 +29,16 @@ from drp_envs.atomic.clip import ClipTracks, track_clip
 from drp_envs.atomic.config import AtomicConfig
 from drp_envs.atomic.flow import DISFlow, FlowEstimator
 from drp_envs.atomic.foreground import Foreground, MotionForeground
+from drp_envs.atomic.spec import ATOMIC_KEYS
 from drp_envs.atomic.tracker import PointTracker, make_tracker
-
-ATOMIC_KEYS: tuple[str, ...] = ("atomic_flow", "atomic_coords", "atomic_mask")
 
 
 def empty_tokens(
     config: AtomicConfig | None = None, num_steps: int | None = None
 ) -> dict[str, np.ndarray]:
     """All-zero tokens (the reset entry); with ``num_steps`` a leading time axis of that length."""
-    cfg = config or AtomicConfig()
-    k, p = cfg.tokens_per_frame, cfg.patch_size
-    lead = () if num_steps is None else (int(num_steps),)
-    return {
-        "atomic_flow": np.zeros((*lead, k, p, p, 2), np.float32),
-        "atomic_coords": np.zeros((*lead, k, 2), np.float32),
-        "atomic_mask": np.zeros((*lead, k), np.float32),
-    }
+    spec = (config or AtomicConfig()).spec
+    return spec.empty(() if num_steps is None else (num_steps,))
 
 
 def check_frame(frame: np.ndarray, image_size: int) -> np.ndarray:

@@ -27,6 +27,7 @@ from gymnasium import spaces
 
 from drp_envs.dmc.randomizer import VisualRandomizer
 from drp_envs.ground_truth import BodyPoses, CameraView, SceneGeometry
+from drp_envs.image_size import check_image_size
 
 SIM_STEPS_PER_EPISODE = 1000  # DMCR episodes: 1000 simulator steps (Sec. 10.2.1)
 DEFAULT_ACTION_REPEAT = 2  # DMCR action repeat (Sec. 10.2.1): 500 agent steps per episode
@@ -358,8 +359,7 @@ class DMCBackend:
             raise ValueError(f"action_repeat must be >= 1, got {action_repeat}")
         if sim_steps < action_repeat:
             raise ValueError(f"sim_steps must be >= action_repeat, got {sim_steps}")
-        if image_size < 1:
-            raise ValueError(f"image_size must be positive, got {image_size}")
+        check_image_size(image_size)
         self.domain, self.task = domain, task
         self.action_repeat = int(action_repeat)
         self.image_size = int(image_size)

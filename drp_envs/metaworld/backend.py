@@ -29,6 +29,7 @@ from metaworld.env_dict import ALL_V3_ENVIRONMENTS, ML1_ARGS_KWARGS
 from metaworld.types import Task
 
 from drp_envs.ground_truth import BodyPoses, CameraView, SceneGeometry
+from drp_envs.image_size import check_image_size
 
 EPISODE_STEPS = 500  # Meta-World's max_path_length; supplementary 10.2.2
 _FOREGROUND_GROUP = 5  # geom group (unused by Meta-World's assets) holding the moving visual geoms
@@ -219,8 +220,7 @@ class MetaWorldBackend:
             raise ValueError(
                 f"unknown Meta-World task {task!r}; expected one of {metaworld_task_names()}"
             )
-        if not isinstance(image_size, int | np.integer) or image_size < 8:
-            raise ValueError(f"image_size must be an integer >= 8, got {image_size!r}")
+        check_image_size(image_size)
         self.task = task
         self.image_size = int(image_size)
         self.camera = camera
