@@ -34,10 +34,10 @@ from torch.distributions import Normal, TanhTransform, TransformedDistribution
 from torch.nn import functional as F
 
 from agents.config import FinetuneConfig
-from drp_models.device import autocast
 from drp_models.networks import MLP
 from drp_models.optim import adam
 from drp_models.rssm import RSSMState
+from drp_models.runtime.device import autocast
 
 
 def lambda_return(reward: Tensor, value: Tensor, discount: float | Tensor, lambda_: float

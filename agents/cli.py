@@ -3,8 +3,8 @@
 Each package registers its own subcommands; this module adds the fine-tuning ones::
 
     drp preview  ...   (drp_envs.cli)          render an environment and its atomic actions
-    drp extract  ...   (drp_models.extract)    atomic-action cache of a video corpus
-    drp videos   ...   (drp_models.sim_corpus) a video corpus rendered from the simulators
+    drp extract  ...   (drp_models.data.extract)    atomic-action cache of a video corpus
+    drp videos   ...   (drp_envs.sim_corpus) a video corpus rendered from the simulators
     drp pretrain ...   (drp_models.pretrain)   Algorithm 1
     drp finetune --env DRP/Reach-v0 --pretrained PATH --variant drp --steps N --seed S \
                  --logdir DIR [--preset small|paper] [--num-envs N] [--set key=value ...]
@@ -25,7 +25,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from drp_models.command_errors import (
+from drp_models.runtime.command_errors import (
     one_line_warnings,
     report,
     report_interrupt,
@@ -35,8 +35,8 @@ from drp_models.command_errors import (
 # (module, function) pairs that register other packages' subcommands.
 EXTERNAL_COMMANDS: tuple[tuple[str, str], ...] = (
     ("drp_envs.cli", "add_commands"),
-    ("drp_models.extract", "add_command"),
-    ("drp_models.sim_corpus", "add_command"),
+    ("drp_models.data.extract", "add_command"),
+    ("drp_envs.sim_corpus", "add_command"),
     ("drp_models.pretrain", "add_command"),
     ("drp_models.visualize", "add_command"),
     ("agents.demo", "add_command"),
@@ -79,7 +79,7 @@ def _check_env_id(env_id: str) -> None:
 
 
 def _check_device(name: str | None) -> None:
-    from drp_models.device_arg import parse_device
+    from drp_models.runtime.device import parse_device
 
     try:
         parse_device(name)
@@ -118,7 +118,7 @@ def _finetune(args: argparse.Namespace) -> int:
                                                                        seed)
         from agents.finetuner import Finetuner, read_weights
         from agents.variants import weights_to_load
-        from drp_models.checkpoint import list_checkpoints
+        from drp_models.runtime.checkpoint import list_checkpoints
 
         if not list_checkpoints(logdir):  # a resumed run keeps its own variant and weights
             weights_to_load(variant, args.pretrained, shipped=False)
@@ -330,7 +330,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     Errors the user can act on, wherever a command meets them (a run folder in use, an
     unreadable file, a full disk, a read-only folder), are one line and exit code 2
-    (`drp_models.command_errors`)."""
+    (`drp_models.runtime.command_errors`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "func", None) is None:

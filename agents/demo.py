@@ -135,7 +135,7 @@ def _check_arguments(args: argparse.Namespace) -> str | None:
 def _run(args: argparse.Namespace) -> int:
     problem = _check_arguments(args)
     if problem is not None:
-        from drp_models.command_errors import report
+        from drp_models.runtime.command_errors import report
 
         return report("demo", problem)
     r = run_demo(args.out, steps=args.steps, episodes=args.episodes, seed=args.seed)

@@ -15,7 +15,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from drp_models.atomic_write import atomic_path
+from drp_models.runtime.atomic_write import atomic_path
 
 
 def random_policy(action_space: gym.spaces.Box, seed: int = 0) -> Callable[[Any], np.ndarray]:

@@ -12,7 +12,8 @@
             Action-Specific Dynamics Model, L_action (Eq. 9)                      (lines 16-18)
             imagine, lambda-returns, critic, actor (Eq. 10-12)                    (lines 19-23)
 
-Run folder (``logdir``): config.json, metrics.jsonl + TensorBoard (drp_models.runs.RunLogger),
+Run folder (``logdir``): config.json, metrics.jsonl + TensorBoard
+(drp_models.runtime.run_folder.RunLogger),
 ``videos/eval-<step>.mp4``, ``checkpoints/step-<step>.pt`` (models, optimizers, RNG states,
 counters) beside ``checkpoints/replay-<step>.npz``. ``Finetuner.from_env`` on a logdir that
 holds a checkpoint resumes it: same step counter, same replay; the interrupted episode is not
@@ -66,12 +67,11 @@ from agents.variants import (
 )
 from agents.world_model import FilterState, WorldModel
 from drp_envs.atomic import TokenSpec
-from drp_models.checkpoint import latest_checkpoint
-from drp_models.device import default_device
-from drp_models.device_arg import parse_device
 from drp_models.pretrained import PretrainedInfo, load_pretrained, read_pretrained
-from drp_models.run_lock import RunLock
-from drp_models.stop_signals import stop_on_signals, stop_requested
+from drp_models.runtime.checkpoint import latest_checkpoint
+from drp_models.runtime.device import default_device, parse_device
+from drp_models.runtime.run_lock import RunLock
+from drp_models.runtime.stop_signals import stop_on_signals, stop_requested
 
 
 def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None,
@@ -224,7 +224,7 @@ class Finetuner:
         A resumed run keeps its stored settings: the arguments given (those left as None are
         not compared) must agree with them, else `agents.persistence.ResumeMismatchError` lists
         the differences; logging/evaluation/checkpoint intervals are applied and recorded.
-        ``logdir`` is locked for this process until :meth:`close` (`drp_models.run_lock`).
+        ``logdir`` is locked for this process until :meth:`close` (`drp_models.runtime.run_lock`).
         """
         v = get_variant("drp" if variant is None else variant)
         config = FinetuneConfig.for_env(env_id, preset or "small", **overrides)
@@ -316,7 +316,7 @@ class Finetuner:
         current step (by a run killed after its last checkpoint) are dropped."""
         if self.logdir is None or self._logger is not None:
             return
-        from drp_models.runs import RunLogger
+        from drp_models.runtime.run_folder import RunLogger
 
         self._logger = RunLogger(self.logdir, self.run_config(), resume_step=self.env_steps)
 
@@ -334,7 +334,7 @@ class Finetuner:
         """Run Algorithm 2 until ``env_steps`` reaches ``steps`` (total, over resumes).
 
         SIGINT / SIGTERM end the loop after the current step; the run saves its checkpoint and
-        `drp_models.stop_signals.RunInterrupted` is raised."""
+        `drp_models.runtime.stop_signals.RunInterrupted` is raised."""
         cfg = self.config
         if self._without_replay:
             raise ValueError("this Finetuner was loaded with with_replay=False: it cannot train")

@@ -8,7 +8,7 @@ newest two pairs are kept. :class:`agents.finetuner.Finetuner` calls these funct
 
 Reading a run folder takes its newest checkpoint whose files both load: a checkpoint or replay
 file that is cut short or damaged is set aside (``<name>.corrupt``) with a warning naming it, and
-the previous pair is used (`drp_models.checkpoint.load_newest_good`).
+the previous pair is used (`drp_models.runtime.checkpoint.load_newest_good`).
 
 Resuming with arguments that differ from the stored run (`resume_changes`) is an error listing
 the differences, except for the bookkeeping fields of :data:`APPLIED_ON_RESUME`, which are applied
@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 from agents.config import FinetuneConfig
 from agents.replay import ReplayBuffer
-from drp_models.checkpoint import (
+from drp_models.runtime.checkpoint import (
     capture_rng_state,
     checkpoint_path,
     list_checkpoints,

@@ -1,8 +1,8 @@
 """Learning curves from run folders: mean over seeds with a spread band, x = env steps.
 
 Each run folder holds ``metrics.jsonl`` (one JSON object per log call with ``"step"``) and
-``config.json`` (see ``drp_models.runs``). Runs are grouped into curves by their folder name with
-the seed suffix removed (``drp-reach-seed2`` -> ``drp-reach``), or by config fields
+``config.json`` (see ``drp_models.runtime.run_folder``). Runs are grouped into curves by their
+folder name with the seed suffix removed (``drp-reach-seed2`` -> ``drp-reach``), or by config fields
 (``label_by="variant"``, ``"variant,env_id"``, or any callable ``(run_dir, config) -> str``).
 """
 
@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drp_models.atomic_write import atomic_write
-from drp_models.runs import CONFIG_FILE, METRICS_FILE, read_metrics
+from drp_models.runtime.atomic_write import atomic_write
+from drp_models.runtime.run_folder import CONFIG_FILE, METRICS_FILE, read_metrics
 
 _SEED_SUFFIX = re.compile(r"[-_.](?:seed|s)[-_=]?\d+$")
 BANDS = ("minmax", "std", "none")

@@ -51,7 +51,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 
-from drp_models.atomic_write import CorruptFileError, atomic_write
+from drp_models.runtime.atomic_write import CorruptFileError, atomic_write
 
 FLOW_KEY = "atomic_flow"
 COORDS_KEY = "atomic_coords"

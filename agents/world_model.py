@@ -23,7 +23,7 @@ Choices (documented deviations / details the paper leaves open):
   (``scratch``) have no bonus.
 - Each part has its own Adam (eps 1e-5) and its own gradient-norm clip (100); one backward pass of
   L_MAE^ft + L_dyn^ft + L_action, then every optimizer steps (their parameters are disjoint).
-- AMP: bf16 autocast on CUDA, nothing on CPU (drp_models.device.autocast).
+- AMP: bf16 autocast on CUDA, nothing on CPU (drp_models.runtime.device.autocast).
 """
 
 from __future__ import annotations
@@ -41,11 +41,11 @@ from agents.variants import Variant
 from drp_envs.atomic import ATOMIC_KEYS
 from drp_models.config import ImageConfig, RSSMConfig
 from drp_models.context import ContextDecoder, ContextEncoder
-from drp_models.device import autocast, no_autocast
 from drp_models.latent_dynamics import sample_frames, select_frames
 from drp_models.networks import MLP, ConvEncoder, image_nll
 from drp_models.optim import adam
 from drp_models.rssm import RSSM, RSSMState
+from drp_models.runtime.device import autocast, no_autocast
 
 
 @dataclass

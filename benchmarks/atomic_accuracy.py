@@ -333,8 +333,8 @@ def corpus_persistence(
     """Share of (slot, window) pairs in which a slot keeps one point through ``window``
     consecutive frames, over every window of every video of a corpus: bidirectional clip
     tracking (``drp extract``) and the step-by-step extractor."""
-    from drp_models.corpora import discover, load_frames
-    from drp_models.extract import video_seed
+    from drp_models.data.corpora import discover, load_frames
+    from drp_models.data.extract import video_seed
 
     records = sorted(discover(data), key=lambda r: r.id)[:limit]
     kept = {"bidirectional": [0, 0], "online": [0, 0]}

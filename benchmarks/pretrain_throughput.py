@@ -68,9 +68,9 @@ def worker(args: argparse.Namespace) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     from drp_models.config import get_preset
-    from drp_models.device import autocast, default_device
     from drp_models.model import DRPModel
     from drp_models.pretrain import PretrainConfig
+    from drp_models.runtime.device import autocast, default_device
 
     overrides = {}
     for pair in args.set or []:

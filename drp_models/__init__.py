@@ -13,9 +13,15 @@ from drp_models.latent_dynamics import LatentDynamicsModel
 from drp_models.mae import MotionMAE
 from drp_models.model import DRPModel
 from drp_models.pretrain import PretrainConfig, pretrain
-from drp_models.pretrained import load_pretrained, save_pretrained, shipped_names
+from drp_models.pretrained import (
+    PretrainedInfo,
+    load_pretrained,
+    read_pretrained,
+    save_pretrained,
+    shipped_names,
+)
 from drp_models.rssm import RSSM, RSSMState
-from drp_models.runs import RunLogger
+from drp_models.runtime.run_folder import RunLogger
 
 __all__ = [
     "DAEConfig",
@@ -26,6 +32,7 @@ __all__ = [
     "ModelConfig",
     "MotionMAE",
     "PretrainConfig",
+    "PretrainedInfo",
     "RSSM",
     "RSSMConfig",
     "RSSMState",
@@ -33,6 +40,7 @@ __all__ = [
     "get_preset",
     "load_pretrained",
     "pretrain",
+    "read_pretrained",
     "save_pretrained",
     "shipped_names",
 ]

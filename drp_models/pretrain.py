@@ -46,7 +46,10 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from drp_models.checkpoint import (
+from drp_models.config import ModelConfig, config_from_dict, config_to_dict, get_preset
+from drp_models.optim import adam
+from drp_models.pretrained import config_differences, save_pretrained
+from drp_models.runtime.checkpoint import (
     capture_rng_state,
     checkpoint_path,
     load_checkpoint,
@@ -55,15 +58,11 @@ from drp_models.checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
-from drp_models.command_errors import report, report_interrupt, user_error_message
-from drp_models.config import ModelConfig, config_from_dict, config_to_dict, get_preset
-from drp_models.device import autocast, default_device
-from drp_models.device_arg import parse_device
-from drp_models.optim import adam
-from drp_models.pretrained import config_differences, save_pretrained
-from drp_models.run_lock import RunLock
-from drp_models.runs import CONFIG_FILE, RunLogger, read_metrics
-from drp_models.stop_signals import stop_on_signals, stop_requested
+from drp_models.runtime.command_errors import report, report_interrupt, user_error_message
+from drp_models.runtime.device import autocast, default_device, parse_device
+from drp_models.runtime.run_folder import CONFIG_FILE, RunLogger, read_metrics
+from drp_models.runtime.run_lock import RunLock
+from drp_models.runtime.stop_signals import stop_on_signals, stop_requested
 
 CHECKPOINT_FORMAT = "drp-pretrain"
 # PretrainConfig fields a resumed run takes from the new arguments (how long it runs, how often it
@@ -218,12 +217,6 @@ def _pick_device(cfg: PretrainConfig, ctx: _Dist) -> torch.device:
     return device
 
 
-def _is_cache(path: Path) -> bool:
-    from drp_models.extract import META_FILE
-
-    return path.is_dir() and (path / META_FILE).is_file()
-
-
 def _check_data_fits_model(atomic: Any, model_cfg: ModelConfig, where: Path) -> None:
     """Refuse an atomic-action cache whose tokens the model cannot read."""
     from drp_envs.atomic import TokenSpec
@@ -237,15 +230,16 @@ def _check_data_fits_model(atomic: Any, model_cfg: ModelConfig, where: Path) -> 
 def _open_sampler(cfg: PretrainConfig, model_cfg: ModelConfig, logdir: Path, ctx: _Dist):
     """Line 2 of Algorithm 1: the unlabeled video dataset D, as a clip sampler over its cache."""
     from drp_envs.atomic import TokenSpec
-    from drp_models.dataset import ClipSampler
-    from drp_models.extract import extract_corpus
+    from drp_models.data.extract import extract_corpus
+    from drp_models.data.sampler import ClipSampler
+    from drp_models.data.shards import is_cache
 
     if cfg.data is None:
         raise ValueError("PretrainConfig.data is required: a video corpus or an extract cache")
     data = Path(cfg.data).expanduser()
     if not data.exists():
         raise FileNotFoundError(f"pre-training data {data} does not exist")
-    if _is_cache(data):
+    if is_cache(data):
         cache = data
     else:
         cache = Path(cfg.cache_dir) if cfg.cache_dir else logdir.parent / f"{logdir.name}-atomic"
@@ -422,11 +416,12 @@ def _stop_agreed(ctx: _Dist, device: torch.device) -> bool:
 def pretrain(cfg: PretrainConfig, logdir: str | Path) -> Path:
     """Run (or resume) DRP pre-training; returns the folder of the final pre-trained weights.
 
-    ``logdir`` is locked for the run's life (`drp_models.run_lock`). Resuming with a config that
-    differs from the stored run's is an error listing the differences, except for the fields of
-    :data:`APPLIED_ON_RESUME`, which are applied and recorded (``resume_changes`` in
-    config.json). SIGINT / SIGTERM save a checkpoint at the current step and raise
-    `drp_models.stop_signals.RunInterrupted` (no final weights are written)."""
+    ``logdir`` is locked for the run's life (`drp_models.runtime.run_lock`). Resuming with a
+    config that differs from the stored run's is an error listing the differences, except for
+    the fields of :data:`APPLIED_ON_RESUME`, which are applied and recorded
+    (``resume_changes`` in config.json). SIGINT / SIGTERM save a checkpoint at the current
+    step and raise `drp_models.runtime.stop_signals.RunInterrupted` (no final weights are
+    written)."""
     logdir = Path(logdir)
     lock = RunLock(logdir) if int(os.environ.get("RANK", "0")) == 0 else None
     try:

@@ -31,9 +31,9 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file
 from safetensors.torch import save as safetensors_bytes
 
-from drp_models.atomic_write import CorruptFileError, write_bytes, write_text
 from drp_models.config import ModelConfig, config_from_dict, config_to_dict
-from drp_models.device import default_device
+from drp_models.runtime.atomic_write import CorruptFileError, write_bytes, write_text
+from drp_models.runtime.device import default_device
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"

@@ -27,12 +27,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from drp_envs.atomic import ATOMIC_KEYS, FRAME_KEYS, TokenSpec  # noqa: E402
-from drp_models.atomic_write import atomic_write  # noqa: E402
-from drp_models.command_errors import report, user_error_message  # noqa: E402
-from drp_models.dataset import ClipSampler  # noqa: E402
-from drp_models.device import default_device  # noqa: E402
+from drp_models.data.sampler import ClipSampler  # noqa: E402
 from drp_models.model import DRPModel  # noqa: E402
 from drp_models.networks import postprocess  # noqa: E402
+from drp_models.runtime.atomic_write import atomic_write  # noqa: E402
+from drp_models.runtime.command_errors import report, user_error_message  # noqa: E402
+from drp_models.runtime.device import default_device  # noqa: E402
 
 CACHE_DIR = "atomic-cache"  # inside the output folder: where raw videos are extracted
 
@@ -199,8 +199,8 @@ def visualize(
     ``data`` is an atomic-action cache or raw videos, extracted into ``cache_dir`` (default
     ``out_dir/atomic-cache``). Bad arguments raise ValueError / FileNotFoundError before any
     work."""
-    from drp_models.device_arg import parse_device
     from drp_models.pretrained import load_pretrained, read_pretrained
+    from drp_models.runtime.device import parse_device
 
     out = Path(out_dir)
     _check_arguments(out, data, num_clips, context_steps, clips_per_label, seq_len)

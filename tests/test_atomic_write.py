@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-import drp_models.atomic_write as aw
+import drp_models.runtime.atomic_write as aw
 from agents.replay import ReplayBuffer
-from drp_models.atomic_write import (
+from drp_models.runtime.atomic_write import (
     FileWriteError,
     atomic_path,
     atomic_write,
@@ -23,8 +23,8 @@ from drp_models.atomic_write import (
     temp_path,
     write_text,
 )
-from drp_models.checkpoint import checkpoint_path, load_checkpoint, save_checkpoint
-from drp_models.runs import RunLogger
+from drp_models.runtime.checkpoint import checkpoint_path, load_checkpoint, save_checkpoint
+from drp_models.runtime.run_folder import RunLogger
 
 
 class _FullDisk(io.RawIOBase):
@@ -61,7 +61,7 @@ def _full_disk_file(tmp, binary):
 @pytest.fixture()
 def full_disk(monkeypatch):
     """Every atomic write gets 1000 bytes of room, then ENOSPC (through the injectable seam
-    ``drp_models.atomic_write._open_temp``)."""
+    ``drp_models.runtime.atomic_write._open_temp``)."""
     monkeypatch.setattr(aw, "_open_temp", _full_disk_file)
 
 

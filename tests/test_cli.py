@@ -6,7 +6,7 @@ import pytest
 
 from agents.cli import build_parser, main, parse_overrides
 from agents.variants import VARIANTS
-from drp_models.runs import RunLogger
+from drp_models.runtime.run_folder import RunLogger
 
 
 def subcommands(parser: argparse.ArgumentParser) -> set[str]:

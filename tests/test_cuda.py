@@ -10,7 +10,7 @@ pytestmark = [pytest.mark.cuda,
 
 
 def test_default_device_is_the_gpu():
-    from drp_models.device import default_device
+    from drp_models.runtime.device import default_device
 
     assert default_device().type == "cuda"
 
@@ -38,8 +38,8 @@ def test_finetune_update_under_bf16_autocast_with_the_intrinsic_bonus():
 
 def test_pretrain_losses_under_autocast():
     from drp_models.config import get_preset
-    from drp_models.device import autocast
     from drp_models.model import DRPModel
+    from drp_models.runtime.device import autocast
     from tests.test_latent_dynamics import synthetic_clips
 
     torch.manual_seed(0)

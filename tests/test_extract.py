@@ -7,17 +7,12 @@ import numpy as np
 import pytest
 
 from drp_envs.atomic import AtomicConfig, extract_clip
-from drp_models.atomic_write import temp_path
-from drp_models.corpora import discover
-from drp_models.extract import (
-    META_FILE,
-    add_command,
-    extract_corpus,
-    shard_name,
-    split_records,
-    video_seed,
-)
-from drp_models.video_io import read_video, write_video
+from drp_envs.video import write_video
+from drp_models.data.corpora import discover
+from drp_models.data.extract import add_command, extract_corpus, split_records, video_seed
+from drp_models.data.shards import META_FILE, shard_name
+from drp_models.data.video_io import read_video
+from drp_models.runtime.atomic_write import temp_path
 
 CONFIG = AtomicConfig(num_points=4, patch_size=8, image_size=32)
 GOOD = ("clip-a", "clip-b", "clip-c", "clip-d", "clip-e")

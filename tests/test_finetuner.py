@@ -14,8 +14,8 @@ import torch
 from agents.config import FinetuneConfig
 from agents.evaluation import random_policy, run_episodes
 from agents.finetuner import Finetuner
-from drp_models.checkpoint import latest_checkpoint
-from drp_models.runs import read_metrics
+from drp_models.runtime.checkpoint import latest_checkpoint
+from drp_models.runtime.run_folder import read_metrics
 
 TINY = dict(preset="tiny", seq_len=6, replay_capacity=2000, episode_steps=25,
             eval_episode_steps=8, eval_episodes=1, log_every=10, train_every=10,

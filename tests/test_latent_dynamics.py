@@ -14,9 +14,9 @@ from drp_models.config import (
     config_to_dict,
     get_preset,
 )
-from drp_models.device import autocast, default_device
 from drp_models.latent_dynamics import LatentDynamicsModel
 from drp_models.model import DRPModel
+from drp_models.runtime.device import autocast, default_device
 
 
 def synthetic_clips(b: int = 2, t: int = 4, k: int = 16, p: int = 16, seed: int = 0) -> dict:
@@ -73,7 +73,7 @@ def test_config_errors():
 def test_autocast_choice_per_device():
     """bf16 autocast: on CUDA by default; on CPU only when asked and the CPU has native bf16;
     no_autocast turns it off inside an autocast region."""
-    from drp_models.device import cpu_bf16_supported, no_autocast
+    from drp_models.runtime.device import cpu_bf16_supported, no_autocast
 
     assert default_device().type == ("cuda" if torch.cuda.is_available() else "cpu")
     with autocast("cpu"):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from agents.plotting import aggregate, find_runs, plot_runs, run_label, strip_seed
-from drp_models.runs import RunLogger
+from drp_models.runtime.run_folder import RunLogger
 
 
 def write_run(root, name, variant, seed, offset=0.0, steps=(0, 1000, 2000, 3000)):

@@ -14,9 +14,9 @@ import pytest
 import torch
 
 from drp_envs.atomic import AtomicConfig
-from drp_models.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from drp_envs.video import write_video
 from drp_models.config import DAEConfig, ImageConfig, ModelConfig, RSSMConfig, config_to_dict
-from drp_models.extract import extract_corpus
+from drp_models.data.extract import extract_corpus
 from drp_models.pretrain import (
     PretrainConfig,
     add_command,
@@ -26,8 +26,8 @@ from drp_models.pretrain import (
     stages_at,
 )
 from drp_models.pretrained import load_pretrained
-from drp_models.runs import read_metrics
-from drp_models.video_io import write_video
+from drp_models.runtime.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from drp_models.runtime.run_folder import read_metrics
 
 REPO = Path(__file__).resolve().parents[1]
 K, P = 4, 8

@@ -15,13 +15,17 @@ import pytest
 import torch
 
 from drp_envs.atomic import AtomicConfig
-from drp_models.checkpoint import CheckpointFallbackWarning, latest_checkpoint, load_checkpoint
+from drp_envs.video import write_video
 from drp_models.config import DAEConfig, ImageConfig, ModelConfig, RSSMConfig
-from drp_models.extract import extract_corpus
+from drp_models.data.extract import extract_corpus
 from drp_models.pretrain import PretrainConfig, main, pretrain
-from drp_models.run_lock import LOCK_FILE, RunLock, RunLockedError
-from drp_models.runs import read_metrics
-from drp_models.video_io import write_video
+from drp_models.runtime.checkpoint import (
+    CheckpointFallbackWarning,
+    latest_checkpoint,
+    load_checkpoint,
+)
+from drp_models.runtime.run_folder import read_metrics
+from drp_models.runtime.run_lock import LOCK_FILE, RunLock, RunLockedError
 
 REPO = Path(__file__).resolve().parents[1]
 K, P = 4, 8

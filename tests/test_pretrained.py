@@ -172,7 +172,7 @@ def test_weights_get_the_usual_file_mode(saved):
 
 @pytest.mark.parametrize("keep", [0.5, 0.0])
 def test_truncated_weights_are_one_line_naming_the_file(saved, keep):
-    from drp_models.atomic_write import CorruptFileError
+    from drp_models.runtime.atomic_write import CorruptFileError
 
     _, folder = saved
     weights = folder / "model.safetensors"

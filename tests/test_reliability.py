@@ -15,14 +15,18 @@ from pathlib import Path
 import pytest
 import torch
 
-import drp_models.atomic_write as aw
+import drp_models.runtime.atomic_write as aw
 from agents.cli import main
 from agents.finetuner import Finetuner
 from agents.persistence import ResumeMismatchError
 from agents.replay import ReplayBuffer
-from drp_models.atomic_write import CorruptFileError
-from drp_models.checkpoint import CheckpointFallbackWarning, latest_checkpoint, load_checkpoint
-from drp_models.run_lock import LOCK_FILE
+from drp_models.runtime.atomic_write import CorruptFileError
+from drp_models.runtime.checkpoint import (
+    CheckpointFallbackWarning,
+    latest_checkpoint,
+    load_checkpoint,
+)
+from drp_models.runtime.run_lock import LOCK_FILE
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = "DRP/Reach-v0"
@@ -236,8 +240,8 @@ def test_two_finetune_processes_on_one_logdir_and_sigint_saves(tmp_path):
     step = int(saved.stem.split("-")[1])
     ft = Finetuner.from_env(ENV, logdir=logdir)  # the lock went with the process
     assert ft.env_steps == step > 0 and ft.seed == 0
-    taken = subprocess.run([sys.executable, "-c", "from drp_models.run_lock import RunLock; "
-                            f"RunLock({str(logdir)!r})"], cwd=REPO, capture_output=True,
+    taken = subprocess.run([sys.executable, "-c", "from drp_models.runtime.run_lock import "
+                            f"RunLock; RunLock({str(logdir)!r})"], cwd=REPO, capture_output=True,
                            text=True)
     assert taken.returncode != 0 and f"in use by pid {os.getpid()}" in taken.stderr
     ft.close()

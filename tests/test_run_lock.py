@@ -10,13 +10,13 @@ from pathlib import Path
 
 import pytest
 
-from drp_models.atomic_write import temp_path
-from drp_models.run_lock import LOCK_FILE, RunLock, RunLockedError
+from drp_models.runtime.atomic_write import temp_path
+from drp_models.runtime.run_lock import LOCK_FILE, RunLock, RunLockedError
 
 REPO = Path(__file__).resolve().parents[1]
-HOLD = ("import sys, time\nfrom drp_models.run_lock import RunLock\n"
+HOLD = ("import sys, time\nfrom drp_models.runtime.run_lock import RunLock\n"
         "lock = RunLock(sys.argv[1])\nprint('held', flush=True)\ntime.sleep(120)\n")
-TRY = ("import sys\nfrom drp_models.run_lock import RunLock, RunLockedError\n"
+TRY = ("import sys\nfrom drp_models.runtime.run_lock import RunLock, RunLockedError\n"
        "try:\n    RunLock(sys.argv[1])\nexcept RunLockedError as err:\n"
        "    print(err)\n    sys.exit(3)\n")
 

@@ -6,8 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from drp_models.corpora import discover
-from drp_models.sim_corpus import (
+from drp_envs.sim_corpus import (
     DEFAULT_SOURCES,
     EVALUATION_TARGETS,
     HeldRandom,
@@ -17,7 +16,8 @@ from drp_models.sim_corpus import (
     render_corpus,
     source_by_name,
 )
-from drp_models.video_io import read_video
+from drp_models.data.corpora import discover
+from drp_models.data.video_io import read_video
 
 TINY = (source_by_name("dmc-finger-spin"), source_by_name("mw-window-open"))
 

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
+from drp_envs.video import write_video
 from drp_models.config import get_preset
-from drp_models.extract import extract_corpus
+from drp_models.data.extract import extract_corpus
 from drp_models.model import DRPModel
 from drp_models.pretrained import save_pretrained
-from drp_models.video_io import write_video
 from drp_models.visualize import add_command, visualize
 
 
@@ -57,7 +57,7 @@ def test_visualize_writes_all_three_figures(corpus_and_model, tmp_path):
 
 def test_unknown_label_is_a_clear_error(corpus_and_model, tmp_path):
     cache, ckpt = corpus_and_model
-    from drp_models.dataset import ClipSampler
+    from drp_models.data.sampler import ClipSampler
     from drp_models.pretrained import load_pretrained
     from drp_models.visualize import clip_motion_features
 

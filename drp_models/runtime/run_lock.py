@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from drp_models.atomic_write import as_write_error, ensure_folder, remove_stale_temps
+from drp_models.runtime.atomic_write import as_write_error, ensure_folder, remove_stale_temps
 
 try:
     import fcntl

@@ -3,8 +3,8 @@
 A checkpoint is a dict the training loop fills (model and optimizer state dicts, the step counter,
 the data sampler's state, ...) plus, by convention, ``"rng": capture_rng_state()`` so that a run
 killed and resumed continues the same random streams. Files live in ``<run>/checkpoints/`` as
-``step-<step>.pt``, written through `drp_models.atomic_write` so that a kill during a save never
-leaves a torn checkpoint behind.
+``step-<step>.pt``, written through `drp_models.runtime.atomic_write` so that a kill during a
+save never leaves a torn checkpoint behind.
 
 Loading verifies the file (the CRC of every record of torch's zip format, then the unpickling):
 a truncated, empty or overwritten file raises `CorruptFileError`. `load_newest_good` walks a run's
@@ -28,7 +28,7 @@ from typing import Any, TypeVar
 import numpy as np
 import torch
 
-from drp_models.atomic_write import CorruptFileError, atomic_write
+from drp_models.runtime.atomic_write import CorruptFileError, atomic_write
 
 CHECKPOINT_DIR = "checkpoints"
 CORRUPT_SUFFIX = ".corrupt"

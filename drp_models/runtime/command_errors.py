@@ -19,9 +19,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from drp_models.atomic_write import CorruptFileError, FileWriteError, as_write_error
-from drp_models.run_lock import RunLockedError
-from drp_models.stop_signals import RunInterrupted
+from drp_models.runtime.atomic_write import CorruptFileError, FileWriteError, as_write_error
+from drp_models.runtime.run_lock import RunLockedError
+from drp_models.runtime.stop_signals import RunInterrupted
 
 EXIT_USAGE = 2
 _WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS)

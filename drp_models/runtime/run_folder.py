@@ -7,7 +7,7 @@ A run folder looks like::
         metrics.jsonl        one JSON object per `RunLogger.log` call: {"step", "time", ...metrics}
         events.out.tfevents.*  the same scalars for TensorBoard (`tensorboard --logdir <logdir>`)
         videos/              clips written by `RunLogger.log_video` (mp4)
-        checkpoints/         written by `drp_models.checkpoint` (not by this module)
+        checkpoints/         written by `drp_models.runtime.checkpoint` (not by this module)
 
 Used by pre-training (`drp_models.pretrain`) and fine-tuning (`agents`). Under DDP only rank 0
 writes; on other ranks every method is a no-op, so callers need no `if rank == 0` of their own.
@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from drp_models.atomic_write import as_write_error, atomic_path, ensure_folder, write_text
+from drp_models.runtime.atomic_write import as_write_error, atomic_path, ensure_folder, write_text
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"

@@ -6,26 +6,7 @@ Each video is read, squashed to ``image_size`` and passed WHOLE through
 :class:`~drp_envs.atomic.AtomicConfig`); the clip sampler later cuts windows out of these
 per-video token streams.
 
-Layout of a cache folder::
-
-    meta.json                          atomic config, image size, format version
-    shard-00000-of-00004.npz           one shard (uncompressed npz, see below)
-    shard-00000-of-00004-report.json   ok ids, skipped ids with the reason, too-short ids
-
-A shard holds, for all its videos concatenated along the frame axis:
-
-==================  ===========================  ==========================================
-member              dtype, shape                 meaning
-==================  ===========================  ==========================================
-``pixels``          uint8 [N, S, S, 3]           the frames
-``atomic_flow``     float16 [N, K, P, P, 2]      flow patches (pixels), drp_envs.atomic.spec
-``atomic_coords``   float32 [N, K, 2]            point positions in [0, 1]
-``atomic_mask``     uint8 [N, K]                 1 where a token is valid
-``offsets``         int64 [V]                    first frame of each video
-``lengths``         int64 [V]                    frames of each video
-``ids``             str [V]                      video ids
-``labels``          str [V]                      labels ("" when unknown)
-==================  ===========================  ==========================================
+The cache folder and its shards are the format of :mod:`drp_models.data.shards`.
 
 Records are split deterministically: sorted by id, record ``i`` goes to shard ``i % n``. A shard
 is written to a temporary file and renamed into place, then its report; a killed run leaves only
@@ -47,9 +28,7 @@ size that fits in memory (e.g. 200 shards of ~1 GB). Readers memory-map the memb
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import hashlib
-import json
 import sys
 import time
 import traceback
@@ -58,37 +37,23 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
 from drp_envs.atomic import AtomicActionExtractor, AtomicConfig, extract_clip
-from drp_models.atomic_write import FileWriteError, atomic_path, remove_stale_temps, write_text
-from drp_models.corpora import LAYOUTS, VideoRecord, discover, load_frames
-from drp_models.video_io import VideoReadError
-
-FORMAT_VERSION = 1
-META_FILE = "meta.json"
-SHARD_GLOB = "shard-*-of-*.npz"
-SHARD_MEMBERS = (
-    "pixels",
-    "atomic_flow",
-    "atomic_coords",
-    "atomic_mask",
-    "offsets",
-    "lengths",
-    "ids",
-    "labels",
+from drp_models.data.corpora import LAYOUTS, VideoRecord, discover, load_frames
+from drp_models.data.shards import (
+    cache_meta,
+    check_meta,
+    read_report,
+    report_name,
+    shard_contents,
+    shard_name,
+    stored_tokens,
+    write_json,
+    write_shard,
 )
-
-
-def shard_name(shard: int, num_shards: int) -> str:
-    """File name of shard ``shard`` of ``num_shards``: ``shard-00003-of-00008.npz``."""
-    return f"shard-{shard:05d}-of-{num_shards:05d}.npz"
-
-
-def report_name(shard: int, num_shards: int) -> str:
-    """File name of the report beside shard ``shard`` of ``num_shards``."""
-    return f"shard-{shard:05d}-of-{num_shards:05d}-report.json"
+from drp_models.data.video_io import VideoReadError
+from drp_models.runtime.atomic_write import FileWriteError, remove_stale_temps
 
 
 def video_seed(seed: int, video_id: str) -> int:
@@ -205,109 +170,14 @@ def _finished(path: Path, stored: dict, inputs: dict[str, list[int]]) -> str | N
     if not stored.get("written", True):
         return "the last run wrote no shard"
     try:
-        with zipfile.ZipFile(path) as archive, np.load(path, allow_pickle=False) as npz:
-            names = {n.removesuffix(".npy") for n in archive.namelist()}
-            if not set(SHARD_MEMBERS) <= names:
-                return "it lacks members"
-            ids, lengths = list(npz["ids"]), npz["lengths"]
-    except (OSError, ValueError, zipfile.BadZipFile, KeyError, EOFError):
+        ids, num_frames = shard_contents(path)
+    except KeyError:
+        return "it lacks members"
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError):
         return "it cannot be read"
-    if ids != stored.get("ok") or int(lengths.sum()) != stored.get("num_frames"):
+    if ids != stored.get("ok") or num_frames != stored.get("num_frames"):
         return "it does not hold the videos its report lists"
     return None
-
-
-def _meta(config: AtomicConfig, min_frames: int, seed: int) -> dict:
-    return {
-        "format_version": FORMAT_VERSION,
-        "atomic_config": dataclasses.asdict(config),
-        "image_size": config.image_size,
-        "tokens_per_frame": config.tokens_per_frame,
-        "min_frames": min_frames,
-        "seed": seed,
-    }
-
-
-def _write_json(path: Path, data: dict) -> None:
-    write_text(path, json.dumps(data, indent=1) + "\n")
-
-
-def _check_meta(out_dir: Path, meta: dict) -> None:
-    """Write ``meta.json``, or refuse a cache folder built with different settings."""
-    meta_path = out_dir / META_FILE
-    if meta_path.exists():
-        existing = json.loads(meta_path.read_text())
-        keys = ("format_version", "atomic_config", "min_frames", "seed")
-        differ = [k for k in keys if existing.get(k) != meta[k]]
-        if differ:
-            raise ValueError(
-                f"{out_dir} holds a cache built with other settings ({', '.join(differ)} "
-                f"differ: {[existing.get(k) for k in differ]} vs {[meta[k] for k in differ]}); "
-                "use another --out folder or delete it"
-            )
-        return
-    _write_json(meta_path, meta)
-
-
-def _tokens(
-    frames: np.ndarray, extractor: AtomicActionExtractor, seed: int
-) -> dict[str, np.ndarray]:
-    tokens = extract_clip(frames, foreground=None, seed=seed, extractor=extractor)
-    out = {
-        "atomic_flow": np.asarray(tokens["atomic_flow"], dtype=np.float16),
-        "atomic_coords": np.asarray(tokens["atomic_coords"], dtype=np.float32),
-        "atomic_mask": (np.asarray(tokens["atomic_mask"]) > 0.5).astype(np.uint8),
-    }
-    extractor.config.spec.check_arrays(out, lead=1, where="extract_clip")
-    if len(out["atomic_flow"]) != len(frames):
-        raise ValueError(f"extract_clip gave {len(out['atomic_flow'])} steps for "
-                         f"{len(frames)} frames")
-    return out
-
-
-FRAME_DTYPES = {
-    "pixels": np.uint8,
-    "atomic_flow": np.float16,
-    "atomic_coords": np.float32,
-    "atomic_mask": np.uint8,
-}
-
-
-def _write_member(archive: zipfile.ZipFile, name: str, parts: list[np.ndarray], shape, dtype):
-    """Stream ``parts`` (concatenated on axis 0) into ``name.npy`` without joining them."""
-    header = {
-        "descr": np.lib.format.dtype_to_descr(np.dtype(dtype)),
-        "fortran_order": False,
-        "shape": tuple(shape),
-    }
-    with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
-        np.lib.format.write_array_header_1_0(member, header)
-        for part in parts:
-            member.write(np.ascontiguousarray(part, dtype=dtype).tobytes())
-
-
-def _save_shard(path: Path, videos: list[dict], config: AtomicConfig) -> int:
-    """Write the shard atomically: an uncompressed npz whose members can be memory-mapped."""
-    frame_shapes = config.spec.shapes(pixels=True)
-    lengths = np.array([len(v["pixels"]) for v in videos], dtype=np.int64)
-    total = int(lengths.sum())
-    small = {
-        "lengths": lengths,
-        "offsets": (np.cumsum(lengths) - lengths).astype(np.int64),
-        "ids": np.array([v["id"] for v in videos], dtype=str),
-        "labels": np.array([v["label"] or "" for v in videos], dtype=str),
-    }
-
-    with (
-        atomic_path(path) as tmp,
-        zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf,
-    ):
-        for key, frame_shape in frame_shapes.items():
-            parts = [v[key] for v in videos]
-            _write_member(zf, key, parts, (total, *frame_shape), FRAME_DTYPES[key])
-        for key, array in small.items():
-            _write_member(zf, key, [array], array.shape, array.dtype)
-    return total
 
 
 def extract_corpus(
@@ -324,7 +194,7 @@ def extract_corpus(
     """Build shard ``shard`` of ``num_shards`` of the atomic-action cache of a corpus.
 
     Args:
-        data: a corpus folder (any layout of :mod:`drp_models.corpora`), a video file, or
+        data: a corpus folder (any layout of :mod:`drp_models.data.corpora`), a video file, or
             already discovered records.
         out_dir: the cache folder (created).
         shard, num_shards: which part of the sorted record list to build.
@@ -333,7 +203,7 @@ def extract_corpus(
         min_frames: videos with fewer frames are dropped and reported (SSV2: 25).
         seed: base seed; each video's keypoint seed is :func:`video_seed` of it and the id.
         progress: show a tqdm bar and print a summary line.
-        layout: force a corpus layout (see :data:`drp_models.corpora.LAYOUTS`).
+        layout: force a corpus layout (see :data:`drp_models.data.corpora.LAYOUTS`).
 
     Returns:
         the :class:`ExtractReport` of the shard (also written as JSON beside it). When the
@@ -345,7 +215,7 @@ def extract_corpus(
     if not isinstance(min_frames, int) or min_frames < 1:
         raise ValueError(f"min_frames must be an int >= 1, got {min_frames!r}")
     out = Path(out_dir)
-    meta = _meta(config, min_frames, seed)
+    meta = cache_meta(config, min_frames, seed)
     path = out / shard_name(shard, num_shards)
     report = ExtractReport(shard_path=path, shard=shard, num_shards=num_shards)
     if isinstance(data, str | Path):
@@ -355,13 +225,8 @@ def extract_corpus(
     mine = split_records(records, shard, num_shards)
     report.inputs = {record.id: input_fingerprint(record) for record in mine}
     if path.exists() or report.report_path.exists():
-        _check_meta(out, meta)
-        stored = None
-        if report.report_path.exists():
-            try:
-                stored = json.loads(report.report_path.read_text())
-            except (OSError, ValueError):
-                stored = None
+        check_meta(out, meta)
+        stored = read_report(report.report_path)
         why = "it has no readable report" if stored is None else None
         why = why or (_finished(path, stored, report.inputs) if path.exists() else "no shard")
         if why is None:
@@ -374,7 +239,7 @@ def extract_corpus(
         if progress and path.exists():
             print(f"{path.name}: rebuilding: {why}")
     out.mkdir(parents=True, exist_ok=True)
-    _check_meta(out, meta)
+    check_meta(out, meta)
     remove_stale_temps(out)  # temporaries of killed runs (their process is gone)
     start = time.perf_counter()
     videos: list[dict] = []
@@ -390,7 +255,8 @@ def extract_corpus(
             report.too_short[record.id] = len(frames)
             continue
         try:
-            tokens = _tokens(frames, extractor, video_seed(seed, record.id))
+            clip = extract_clip(frames, seed=video_seed(seed, record.id), extractor=extractor)
+            tokens = stored_tokens(clip, config, len(frames))
         except Exception as err:  # one bad video must not lose the rest of the shard
             where = traceback.extract_tb(err.__traceback__)[-1]
             report.skipped[record.id] = (
@@ -403,11 +269,11 @@ def extract_corpus(
     bar.close()
     report.written = bool(videos) or not report.skipped
     if report.written:
-        report.num_frames = _save_shard(path, videos, config)
+        report.num_frames = write_shard(path, videos, config)
     else:  # every video failed: leave no shard that a later run would take as finished
         path.unlink(missing_ok=True)
     report.seconds = time.perf_counter() - start
-    _write_json(report.report_path, report.to_json())
+    write_json(report.report_path, report.to_json())
     if progress:
         print(report.summary())
     return report

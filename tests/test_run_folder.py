@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from drp_models.checkpoint import (
+from drp_models.runtime.checkpoint import (
     capture_rng_state,
     checkpoint_path,
     latest_checkpoint,
@@ -16,7 +16,7 @@ from drp_models.checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
-from drp_models.runs import RunLogger, read_metrics
+from drp_models.runtime.run_folder import RunLogger, read_metrics
 
 
 def test_run_logger_writes_config_metrics_and_tensorboard(tmp_path):
@@ -112,8 +112,8 @@ def test_rng_state_round_trip_through_a_checkpoint(tmp_path):
 def test_load_verifies_the_file_and_newest_good_falls_back(tmp_path):
     import warnings
 
-    from drp_models.atomic_write import CorruptFileError
-    from drp_models.checkpoint import CheckpointFallbackWarning, load_newest_good
+    from drp_models.runtime.atomic_write import CorruptFileError
+    from drp_models.runtime.checkpoint import CheckpointFallbackWarning, load_newest_good
 
     for step in (1, 2, 3):
         save_checkpoint(checkpoint_path(tmp_path, step), {"step": step, "w": torch.ones(50)})

@@ -3,7 +3,11 @@
 bf16 autocast (float32 weights, bf16 compute where autocast allows it) is the default on CUDA.
 On CPU it pays only for large matrix products on a CPU with native bf16 (AMX or AVX512-BF16):
 :func:`cpu_bf16_supported` says whether this one has it, and callers enable it for the parts
-where it was measured to pay (see docs/speed.md)."""
+where it pays (``FinetuneConfig.cpu_bf16``).
+
+:func:`parse_device` checks the ``--device`` a user gives before anything is built: one-line
+errors for a name torch does not know and for a CUDA device on a machine without CUDA (or
+without that GPU)."""
 
 from __future__ import annotations
 
@@ -39,3 +43,28 @@ def cpu_bf16_supported() -> bool:
     cpu = getattr(torch, "cpu", None)
     checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
     return any(bool(getattr(cpu, name, lambda: False)()) for name in checks)
+
+
+def parse_device(name: str | torch.device | None) -> torch.device:
+    """``name`` as a torch.device (None: `default_device`); raises ValueError when it does not
+    name a device this machine has."""
+    if name is None:
+        return default_device()
+    if isinstance(name, torch.device):
+        device = name
+    else:
+        try:
+            device = torch.device(str(name))
+        except (RuntimeError, ValueError):
+            raise ValueError(f"unknown device {str(name)!r}: expected cpu, cuda, cuda:N, mps, "
+                             "...") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {str(name)!r} asked for, but CUDA is not available here "
+                             "(use --device cpu, or leave --device out)")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"device {str(name)!r} asked for, but this machine has "
+                             f"{torch.cuda.device_count()} CUDA device(s)")
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"device {str(name)!r} asked for, but MPS is not available here")
+    return device

@@ -1,9 +1,9 @@
 """Random fixed-length windows of the atomic-action cache, as torch batches for pre-training.
 
 :class:`ClipSampler` reads a cache folder written by ``drp extract``
-(:mod:`drp_models.extract`) and draws, per sample, one video uniformly among those with at least
-``seq_len`` frames and a uniform random window of ``seq_len`` contiguous frames in it (IPV/DRP on
-SSV2: one random 25-frame window per video).
+(:mod:`drp_models.data.extract`, format :mod:`drp_models.data.shards`) and draws, per sample,
+one video uniformly among those with at least ``seq_len`` frames and a uniform random window of
+``seq_len`` contiguous frames in it (IPV/DRP on SSV2: one random 25-frame window per video).
 
 The first step of a window keeps its tokens: index ``t0`` of a window carries ``u_{t0-1}``, the
 motion ``o_{t0-1} -> o_{t0}`` measured when the whole video was extracted, which is real data
@@ -17,72 +17,14 @@ are read. ``mmap=False`` loads every shard into memory (faster for small corpora
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import zipfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from drp_envs.atomic import FRAME_KEYS, AtomicConfig
-from drp_models.extract import META_FILE, SHARD_GLOB, SHARD_MEMBERS, extract_corpus
-
-
-def _mmap_npz_member(path: Path, archive: zipfile.ZipFile, name: str) -> np.ndarray | None:
-    """Memory-map member ``name`` of an uncompressed npz, or ``None`` if it cannot be mapped."""
-    info = archive.getinfo(name + ".npy")
-    if info.compress_type != zipfile.ZIP_STORED:
-        return None
-    with open(path, "rb") as handle:
-        handle.seek(info.header_offset)
-        local = handle.read(30)  # the zip local file header: name and extra lengths at 26, 28
-        name_len = int.from_bytes(local[26:28], "little")
-        extra_len = int.from_bytes(local[28:30], "little")
-        handle.seek(info.header_offset + 30 + name_len + extra_len)
-        version = np.lib.format.read_magic(handle)
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(handle)
-        elif version == (2, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(handle)
-        else:
-            return None
-        if dtype.hasobject:
-            return None
-        offset = handle.tell()
-    if int(np.prod(shape)) == 0:
-        return np.zeros(shape, dtype)
-    order = "F" if fortran else "C"
-    return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape, order=order)
-
-
-def _load_shard(path: Path, mmap: bool) -> dict[str, np.ndarray]:
-    with zipfile.ZipFile(path) as archive:
-        names = {n.removesuffix(".npy") for n in archive.namelist()}
-        missing = [m for m in SHARD_MEMBERS if m not in names]
-        if missing:
-            raise ValueError(f"{path} is not an atomic-action shard: missing {missing}")
-        arrays: dict[str, np.ndarray] = {}
-        if mmap:
-            for key in FRAME_KEYS:
-                mapped = _mmap_npz_member(path, archive, key)
-                if mapped is not None:
-                    arrays[key] = mapped
-    with np.load(path, allow_pickle=False) as npz:
-        for key in SHARD_MEMBERS:
-            if key not in arrays:
-                arrays[key] = npz[key]
-    return arrays
-
-
-def read_cache_config(cache_dir: str | Path) -> AtomicConfig:
-    """The :class:`AtomicConfig` a cache folder was built with (from its ``meta.json``)."""
-    meta_path = Path(cache_dir) / META_FILE
-    if not meta_path.is_file():
-        raise ValueError(f"{cache_dir} is not an atomic-action cache: no {META_FILE}")
-    stored = json.loads(meta_path.read_text())["atomic_config"]
-    known = {f.name for f in dataclasses.fields(AtomicConfig)}
-    return AtomicConfig(**{k: v for k, v in stored.items() if k in known})
+from drp_models.data.extract import extract_corpus
+from drp_models.data.shards import META_FILE, SHARD_GLOB, read_cache_config, read_shard
 
 
 def _as_tensors(parts: dict[str, list[np.ndarray]]) -> dict[str, torch.Tensor]:
@@ -148,7 +90,7 @@ class ClipSampler:
                 f"{self.cache_dir} mixes shards of different --num-shards ({sorted(splits)}); "
                 "keep one split per cache folder"
             )
-        self._shards = [_load_shard(p, mmap) for p in paths]
+        self._shards = [read_shard(p, mmap) for p in paths]
         self._check_shapes(paths)
         ids, labels, index = [], [], []
         for s, shard in enumerate(self._shards):

@@ -9,7 +9,7 @@ less the umask), as ``open(path, "w")`` gives.
 
 A process killed during a write (kill -9) cannot clean up: its temporary stays behind, named with
 its pid. `remove_stale_temps` deletes the temporaries of processes that no longer exist; run
-folders call it when they start (`drp_models.run_lock.RunLock`).
+folders call it when they start (`drp_models.runtime.run_lock.RunLock`).
 
 A file that cannot be read back (a torn write of an older version, a disk fault) is reported by
 its reader as a one-line :class:`CorruptFileError` naming it. Errors of writing a user can act on

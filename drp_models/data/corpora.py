@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drp_models.video_io import (
+from drp_models.data.video_io import (
     FRAME_EXTENSIONS,
     VIDEO_EXTENSIONS,
     VideoReadError,

@@ -2,14 +2,14 @@
 
 DRP pre-trains on Something-Something-V2 (supplementary 10.1). For a corpus that needs no
 download, this module renders short videos of simulated bodies whose morphologies are NOT the
-evaluation targets: the DMCR tasks (walker, hopper, cheetah) and the six Meta-World tasks
-(dial-turn, drawer-open, lever-pull, button-press-topdown-wall, reach, door-lock) are excluded.
+evaluation targets: the bodies of the registered DRP tasks (:mod:`drp_envs.registration`: walker,
+hopper, cheetah and six Meta-World tasks) are excluded.
 
 * dm_control sources render through :class:`drp_envs.dmc.DMCBackend` with every DMC Remastered
   visual factor redrawn per video (``vary="all"``; the manipulator keeps its camera, whose jitter
   can point it away from the arm) and are driven by exploratory, temporally correlated random
   actions: an Ornstein-Uhlenbeck process or uniform actions held for k steps.
-* Meta-World sources render through :class:`drp_envs.metaworld.backend.MetaWorldBackend` and are
+* Meta-World sources render through :class:`drp_envs.metaworld.MetaWorldBackend` and are
   driven by Meta-World's scripted policy of the task plus Ornstein-Uhlenbeck noise, which gives
   purposeful reaching, grasping and pushing; every 3rd step is recorded (80 Hz -> 26.7 fps).
 
@@ -39,18 +39,12 @@ import numpy as np
 from tqdm import tqdm
 
 from drp_envs.image_size import check_image_size
-from drp_models.video_io import write_video
+from drp_envs.registration import DMCR_TASKS, METAWORLD_TASKS
+from drp_envs.video import write_video
 
-EVALUATION_TARGETS = (  # never rendered into the pre-training corpus
-    "walker",
-    "hopper",
-    "cheetah",
-    "dial-turn-v3",
-    "drawer-open-v3",
-    "lever-pull-v3",
-    "button-press-topdown-wall-v3",
-    "reach-v3",
-    "door-lock-v3",
+# never rendered into the pre-training corpus: the morphologies of the registered DRP tasks
+EVALUATION_TARGETS: tuple[str, ...] = tuple(
+    dict.fromkeys([domain for domain, _ in DMCR_TASKS.values()] + list(METAWORLD_TASKS.values()))
 )
 OU_THETA = (0.05, 0.3)  # mean-reversion rate of the Ornstein-Uhlenbeck actions, drawn per video
 OU_SIGMA = (0.15, 0.5)  # OU noise scale (action units per step), drawn per video
@@ -187,7 +181,7 @@ class _Recorder:
         else:
             from metaworld.policies import ENV_POLICY_MAP
 
-            from drp_envs.metaworld.backend import MetaWorldBackend
+            from drp_envs.metaworld import MetaWorldBackend
 
             self.backend = MetaWorldBackend(source.task, image_size=image_size)
             self.scripted = ENV_POLICY_MAP[source.task]()
