@@ -11,12 +11,14 @@
 import drp_envs  # noqa: F401  (registers the DRP/* ids)
 from agents.config import FinetuneConfig
 from agents.evaluation import random_policy, run_episodes
-from agents.finetuner import ActorPolicy, Finetuner
+from agents.finetuner import Finetuner
+from agents.policy import ActorPolicy, ActorState
 from agents.variants import VARIANTS, Variant, get_variant
 
 __all__ = [
     "VARIANTS",
     "ActorPolicy",
+    "ActorState",
     "FinetuneConfig",
     "Finetuner",
     "Variant",

@@ -37,7 +37,7 @@ EXTERNAL_COMMANDS: tuple[tuple[str, str], ...] = (
     ("drp_envs.cli", "add_commands"),
     ("drp_models.data.extract", "add_command"),
     ("drp_envs.sim_corpus", "add_command"),
-    ("drp_models.pretrain", "add_command"),
+    ("drp_models.pretrain_cli", "add_command"),
     ("drp_models.visualize", "add_command"),
     ("agents.demo", "add_command"),
 )
@@ -116,7 +116,8 @@ def _finetune(args: argparse.Namespace) -> int:
         seed = 0 if args.seed is None else args.seed
         logdir = Path(args.logdir) if args.logdir else default_logdir(variant.name, args.env,
                                                                        seed)
-        from agents.finetuner import Finetuner, read_weights
+        from agents.finetuner import Finetuner
+        from agents.run_setup import read_weights
         from agents.variants import weights_to_load
         from drp_models.runtime.checkpoint import list_checkpoints
 
@@ -202,7 +203,7 @@ def _env_for(env_id: str, finetuner: object) -> object:
     checkpoint's."""
     import gymnasium as gym
 
-    from agents.finetuner import make_env
+    from agents.driver import make_env
 
     env = make_env(env_id, finetuner.env_kwargs, finetuner.config.eval_episode_steps)
     actions, space = env.action_space, env.observation_space

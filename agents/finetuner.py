@@ -12,34 +12,30 @@
             Action-Specific Dynamics Model, L_action (Eq. 9)                      (lines 16-18)
             imagine, lambda-returns, critic, actor (Eq. 10-12)                    (lines 19-23)
 
+Lines 7-9 are the driver's (:mod:`agents.driver`: vector env, autoreset, episode statistics, the
+prefill hand-off); :meth:`Finetuner.act` is lines 7-8 for a batch of envs. Building a run and
+the checks it passes: :mod:`agents.run_setup` and :mod:`agents.run_checks`; checkpoints:
+:mod:`agents.persistence`.
+
 Run folder (``logdir``): config.json, metrics.jsonl + TensorBoard
-(drp_models.runtime.run_folder.RunLogger),
-``videos/eval-<step>.mp4``, ``checkpoints/step-<step>.pt`` (models, optimizers, RNG states,
-counters) beside ``checkpoints/replay-<step>.npz``. ``Finetuner.from_env`` on a logdir that
-holds a checkpoint resumes it: same step counter, same replay; the interrupted episode is not
-continued (a new one starts, marked is_first in the replay).
+(drp_models.runtime.run_folder.RunLogger), ``videos/eval-<step>.mp4``,
+``checkpoints/step-<step>.pt`` (models, optimizers, RNG states, counters) beside
+``checkpoints/replay-<step>.npz``. ``Finetuner.from_env`` on a logdir that holds a checkpoint
+resumes it: same step counter, same replay; the interrupted episode is not continued (a new one
+starts, marked is_first in the replay).
 
-With ``num_envs > 1`` the steps are collected from ``gymnasium.make_vec(..., "async")``; a
-vector step adds up to ``num_envs`` env steps, so ``train(steps)`` may end up to
-``num_envs - 1`` steps past ``steps``. An env step is an action taken: the reset step of the
-next-step autoreset is stored (is_first) but not counted. The async workers are started with
-"spawn" (MuJoCo's EGL contexts hang in a forked child), so a script that trains with
-``num_envs > 1`` needs the usual ``if __name__ == "__main__":`` guard.
-
-The filter of line 7 starts when the prefill ends (the prefill needs no model); each env keeps
-taking random actions until its next episode starts, and from that step on acts with the actor,
-so that the filter never starts in the middle of an episode.
+With ``num_envs > 1`` a vector step adds up to ``num_envs`` env steps, so ``train(steps)`` may
+end up to ``num_envs - 1`` steps past ``steps``. An env step is an action taken: the reset step
+of the next-step autoreset is stored (is_first) but not counted.
 """
 
 from __future__ import annotations
 
 import time
-import warnings
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
 from tqdm.auto import tqdm
@@ -47,76 +43,26 @@ from tqdm.auto import tqdm
 import drp_envs  # noqa: F401  (registers the DRP/* ids)
 from agents.behavior import ActorCritic
 from agents.config import FinetuneConfig
+from agents.driver import Driver, make_env
 from agents.evaluation import run_episodes
 from agents.memory import check_update_memory
-from agents.persistence import (
-    apply_resume_changes,
-    read_run,
-    restore_run,
-    resume_changes,
-    save_run,
-)
+from agents.persistence import load_run, save_run
+from agents.policy import ActorPolicy, ActorState
 from agents.replay import ReplayBuffer
-from agents.run_checks import check_episode_lengths
-from agents.variants import (
-    Variant,
-    check_observation_space,
-    check_pretrained_config,
-    get_variant,
-    weights_to_load,
-)
-from agents.world_model import FilterState, WorldModel
-from drp_envs.atomic import TokenSpec
-from drp_models.pretrained import PretrainedInfo, load_pretrained, read_pretrained
-from drp_models.runtime.checkpoint import latest_checkpoint
-from drp_models.runtime.device import default_device, parse_device
-from drp_models.runtime.run_lock import RunLock
+from agents.run_checks import check_env, token_spec_for
+from agents.run_setup import start_run
+from agents.variants import Variant
+from agents.world_model import WorldModel
+from drp_models.runtime.device import default_device
 from drp_models.runtime.stop_signals import stop_on_signals, stop_requested
-
-
-def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None,
-             max_episode_steps: int | None = None) -> gym.Env:
-    """``gym.make`` with clear errors for an unknown id or an unsupported keyword argument."""
-    kwargs = dict(env_kwargs or {})
-    if max_episode_steps is not None:
-        kwargs["max_episode_steps"] = int(max_episode_steps)
-    try:
-        return gym.make(env_id, **kwargs)
-    except gym.error.Error as err:
-        raise ValueError(f"cannot make environment {env_id!r}: {err}") from err
-    except TypeError as err:
-        raise ValueError(
-            f"environment {env_id!r} does not accept keyword arguments {sorted(kwargs)}: {err}"
-        ) from err
-
-
-class ActorPolicy:
-    """Actor mode on one environment, with the recurrent filter state inside (``reset()``)."""
-
-    def __init__(self, finetuner: Finetuner, sample: bool = False) -> None:
-        self.ft, self.sample = finetuner, sample
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the episode: the next observation is an episode start."""
-        self.state = self.ft.world_model.initial_filter(1)
-        self.prev_action = torch.zeros(1, self.ft.action_dim)
-        self.first = True
-
-    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        batched = {k: np.asarray(v)[None] for k, v in obs.items()}
-        action = self.ft._act(batched, self.state, self.prev_action,
-                              torch.tensor([self.first]), sample=self.sample)
-        self.prev_action = torch.as_tensor(action)
-        self.first = False
-        return action[0]
 
 
 class Finetuner:
     """The fine-tuning run: env(s), world model, actor-critic, replay, logging, checkpoints.
 
     Build it with :meth:`from_env` (or :meth:`load`), then call :meth:`train` and
-    :meth:`evaluate`.
+    :meth:`evaluate`. Building checks the environment and the model against the variant
+    (:func:`agents.run_checks.check_env`) and raises ``ValueError`` before any training.
     """
 
     def __init__(
@@ -138,15 +84,10 @@ class Finetuner:
         self.logdir = Path(logdir) if logdir is not None else None
         self.device = torch.device(device) if device is not None else default_device()
         self.pretrained_source = pretrained_source
-        self.token_spec: TokenSpec | None = None
-        self.env_kwargs: dict[str, Any] = {}
-        if pretrained_model is not None:  # the env extracts the tokens the DAE was trained on
-            self.token_spec = TokenSpec.from_model(pretrained_model.config)
-            if self.token_spec.image_size != config.image_size:
-                raise ValueError(f"the config's image_size is {config.image_size}, the "
-                                 f"pre-trained model reads {self.token_spec.image_size} x "
-                                 f"{self.token_spec.image_size} frames")
-            self.env_kwargs = self.token_spec.env_kwargs()
+        # the env extracts the tokens the DAE was trained on
+        self.token_spec = token_spec_for(config, pretrained_model)
+        self.env_kwargs: dict[str, Any] = ({} if self.token_spec is None
+                                           else self.token_spec.env_kwargs())
         torch.manual_seed(self.seed)
         np.random.seed(self.seed)
         # The evaluation env doubles as the check that the env emits what the variant reads.
@@ -159,24 +100,11 @@ class Finetuner:
                 f"variant {variant.name!r} needs gym.make({env_id!r}, **{self.env_kwargs}) "
                 f"(an environment that extracts {variant.name} atomic actions): {err}"
             ) from err
-        space = self.eval_env.observation_space
-        check_observation_space(variant, space, env_id)
-        if pretrained_model is not None:
-            info = getattr(pretrained_model, "pretrained_info", None)
-            check_pretrained_config(variant, pretrained_model.config, pretrained_source or "",
-                                    None if info is None else info.schedule)
-            if variant.needs_atomic:
-                self.token_spec.check_space(space, f"environment {env_id!r}")
-        action_space = self.eval_env.action_space
-        if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
-            raise ValueError(f"{env_id!r} must have a 1-D Box action space, got {action_space}")
-        if tuple(space.spaces["pixels"].shape) != (config.image_size, config.image_size, 3):
-            raise ValueError(
-                f"{env_id!r} emits pixels {tuple(space.spaces['pixels'].shape)}, the config "
-                f"expects ({config.image_size}, {config.image_size}, 3) (field image_size)"
-            )
-        self.observation_space, self.action_space = space, action_space
-        self.action_dim = int(action_space.shape[0])
+        check_env(self.eval_env, env_id, config, variant, pretrained_model,
+                  pretrained_source or "")
+        self.observation_space = space = self.eval_env.observation_space
+        self.action_space = self.eval_env.action_space
+        self.action_dim = int(self.action_space.shape[0])
         if pretrained_model is not None:
             pretrained_model.to(self.device).train()
         self.world_model = WorldModel(config, variant, self.action_dim, pretrained_model,
@@ -192,87 +120,15 @@ class Finetuner:
         self.warmed_up = False
         self._credit = 0  # env steps not yet paid for by an update (train_every)
         self._action_rng = np.random.default_rng(self.seed)
-        self._venv: gym.vector.VectorEnv | None = None
+        self._driver: Driver | None = None
         self._logger = None
         self._last_eval: dict[str, Any] | None = None
         self._without_replay = False  # loaded with with_replay=False: never save or train
         if config.memory_check:  # measured on one sequence, before any env step
             self.memory_estimate = check_update_memory(self)
 
-    # ---------------------------------------------------------------------------- building
-    @classmethod
-    def from_env(
-        cls,
-        env_id: str,
-        pretrained: str | Path | PretrainedInfo | None = None,
-        variant: str | None = None,
-        preset: str | None = None,
-        seed: int | None = None,
-        logdir: str | Path | None = None,
-        num_envs: int | None = None,
-        device: torch.device | str | None = None,
-        **overrides: Any,
-    ) -> Finetuner:
-        """Build a run for ``env_id``; resume it if ``logdir`` holds a checkpoint.
-
-        Every check (unknown variant or device, env without the observations the variant reads,
-        a pre-trained folder that is not a DRP checkpoint or does not match the variant, episode
-        lengths beyond the task's) raises ``ValueError`` here, before any training.
-        ``overrides`` are FinetuneConfig fields (strings are converted). ``variant``,
-        ``preset``, ``seed`` and ``num_envs`` default to "drp", "small", 0 and 1 for a new run.
-
-        A resumed run keeps its stored settings: the arguments given (those left as None are
-        not compared) must agree with them, else `agents.persistence.ResumeMismatchError` lists
-        the differences; logging/evaluation/checkpoint intervals are applied and recorded.
-        ``logdir`` is locked for this process until :meth:`close` (`drp_models.runtime.run_lock`).
-        """
-        v = get_variant("drp" if variant is None else variant)
-        config = FinetuneConfig.for_env(env_id, preset or "small", **overrides)
-        device = parse_device(device)
-        lock = RunLock(logdir) if logdir is not None else None
-        try:
-            if logdir is not None and latest_checkpoint(logdir) is not None:
-                ft = cls.load(logdir, device=device)
-                try:
-                    if ft.env_id != env_id or variant is not None and ft.variant.name != v.name:
-                        raise ValueError(
-                            f"{logdir} holds a run of {ft.env_id!r} / variant "
-                            f"{ft.variant.name!r}, not {env_id!r} / {v.name!r}: use another "
-                            "logdir"
-                        )
-                    apply_resume_changes(ft, resume_changes(ft, pretrained, preset, seed,
-                                                            num_envs, overrides))
-                except BaseException:
-                    ft.close()
-                    raise
-                lock.release()  # ft holds the folder through its own lock (taken by load)
-                return ft
-            check_episode_lengths(config, env_id)
-            model, source = None, None
-            if v.pretrained:
-                info = read_weights(weights_to_load(v, pretrained))
-                model, source = load_weights(info, device), info.source
-            elif v.random_init:  # no-pre: the DRP stack of the model preset, random weights
-                from drp_models.config import get_preset, preset_names
-                from drp_models.model import DRPModel
-
-                torch.manual_seed(0 if seed is None else seed)
-                model = DRPModel(get_preset(preset if preset in preset_names() else "small"))
-                if pretrained is not None:
-                    warnings.warn(f"variant {v.name!r} starts from random weights; ignoring "
-                                  f"{pretrained}", stacklevel=2)
-            elif pretrained is not None:
-                warnings.warn(f"variant {v.name!r} uses no pre-trained model; ignoring "
-                              f"{pretrained}", stacklevel=2)
-            ft = cls(env_id, config, v, model, seed=0 if seed is None else seed, logdir=logdir,
-                     num_envs=1 if num_envs is None else num_envs, device=device,
-                     pretrained_source=source)
-        except BaseException:
-            if lock is not None:
-                lock.release()
-            raise
-        ft._run_lock, ft.resume_changes = lock, []
-        return ft
+    # a new run for an env and a variant, or the run a logdir holds, resumed: see start_run
+    from_env = classmethod(start_run)
 
     @classmethod
     def load(cls, path: str | Path, device: torch.device | str | None = None,
@@ -284,32 +140,7 @@ class Finetuner:
         :meth:`close`. ``with_replay=False`` skips reading the replay file (enough to evaluate
         the policy; the replay stays empty, so do not resume training from such an instance),
         takes no lock and changes nothing in the folder."""
-        device = parse_device(device)
-        given = Path(path)
-        folder = given if given.is_dir() else (
-            given.parent.parent if given.parent.name == "checkpoints" else None)
-        lock = RunLock(folder) if with_replay and folder is not None else None
-        try:
-            state, path, logdir, replay = read_run(path, with_replay=with_replay,
-                                                   set_aside_bad=lock is not None)
-            variant = get_variant(state["variant"])
-            config = FinetuneConfig.from_dict(state["config"])
-            model = None
-            if state["model_config"] is not None:
-                from drp_models.config import config_from_dict
-                from drp_models.model import DRPModel
-
-                model = DRPModel(config_from_dict(state["model_config"]))
-            ft = cls(state["env_id"], config, variant, model, seed=state["seed"], logdir=logdir,
-                     num_envs=state["num_envs"], device=device,
-                     pretrained_source=state.get("pretrained_source"))
-            restore_run(ft, state, replay)
-        except BaseException:
-            if lock is not None:
-                lock.release()
-            raise
-        ft._run_lock = lock
-        return ft
+        return load_run(cls, path, device, with_replay)
 
     def _open_logger(self) -> None:
         """Open the run folder's logger (at the first train/log call). Entries logged after the
@@ -339,30 +170,28 @@ class Finetuner:
         if self._without_replay:
             raise ValueError("this Finetuner was loaded with with_replay=False: it cannot train")
         self._open_logger()
-        venv, obs = self._collector()
+        if self._driver is None:
+            # a fresh run starts from its seed, a resumed one from a seed of its episode count
+            self._driver = Driver(
+                self.env_id, self.num_envs, self.env_kwargs, cfg.episode_steps, self.replay,
+                self, self._action_rng, seed=self.seed + 10007 * self.episodes)
+        driver = self._driver
         start_steps, start_time = self.env_steps, time.time()
         sums: dict[str, float] = defaultdict(float)
         count = 0
         bar = tqdm(total=steps, initial=min(self.env_steps, steps), disable=not progress,
                    desc=f"finetune {self.env_id} [{self.variant.name}]", unit="step")
         while self.env_steps < steps and stop_requested() is None:
-            # random exploration (Table 5) during the prefill, and after it in each env until its
-            # next episode starts: the filter (line 7) starts at an episode start, never mid-way
-            action = self._action_rng.uniform(self.action_space.low, self.action_space.high,
-                                              (self.num_envs, self.action_dim))
-            action = action.astype(np.float32)
-            if self.env_steps >= cfg.prefill:
-                if self._filter is None:
-                    self._filter = self.world_model.initial_filter(self.num_envs)
-                self._on_policy |= self._first
-                # lines 7-8: posterior z_t, s_t and a_t ~ pi(a_t | s_t)
-                policy = self._act(obs, self._filter, torch.as_tensor(self._prev_action),
-                                   torch.as_tensor(self._first), sample=True)
-                action = np.where(self._on_policy[:, None], policy, action).astype(np.float32)
+            # lines 7-8: random exploration (Table 5) during the prefill, then the actor
+            action = driver.actions(acting=self.env_steps >= cfg.prefill)
             before = self.env_steps
-            obs, n = self._env_step(venv, action)  # line 9 (adds every env's step to the replay)
-            bar.update(n)
-            self._credit += n
+            taken, episodes = driver.step(action)  # line 9 (every env's step into the replay)
+            self.env_steps += taken
+            for stats in episodes:
+                self.episodes += 1
+                self._log(stats)
+            bar.update(taken)
+            self._credit += taken
             if self.env_steps >= cfg.prefill and self.replay.num_sequences() > 0:
                 todo = 0
                 if not self.warmed_up:
@@ -399,77 +228,28 @@ class Finetuner:
         self.updates += 1
         return metrics
 
-    # -------------------------------------------------------------------------- collection
-    def _collector(self) -> tuple[gym.vector.VectorEnv, dict[str, np.ndarray]]:
-        if self._venv is None:
-            kwargs = dict(self.env_kwargs)
-            if self.config.episode_steps is not None:
-                kwargs["max_episode_steps"] = self.config.episode_steps
-            if self.num_envs > 1:  # spawn: MuJoCo's GL contexts do not survive a fork
-                self._venv = gym.make_vec(self.env_id, num_envs=self.num_envs,
-                                          vectorization_mode="async",
-                                          vector_kwargs={"context": "spawn"}, **kwargs)
-            else:
-                self._venv = gym.make_vec(self.env_id, num_envs=1, vectorization_mode="sync",
-                                          **kwargs)
-            # a fresh run starts from ``seed``; a resumed one from a seed of its episode count
-            obs, _ = self._venv.reset(seed=self.seed + 10007 * self.episodes)
-            self._obs = obs
-            self._done = np.zeros(self.num_envs, bool)
-            self._ep_return = np.zeros(self.num_envs)
-            self._ep_success = np.zeros(self.num_envs, bool)
-            self._prev_action = np.zeros((self.num_envs, self.action_dim), np.float32)
-            self._first = np.ones(self.num_envs, bool)
-            self._on_policy = np.zeros(self.num_envs, bool)  # env acts with the actor
-            self._filter = None
-            zeros = np.zeros(self.action_dim, np.float32)
-            for i in range(self.num_envs):
-                self.replay.add(_index(obs, i), zeros, 0.0, True, False, env_index=i)
-        return self._venv, self._obs
-
-    def _env_step(self, venv: gym.vector.VectorEnv, action: np.ndarray
-                  ) -> tuple[dict[str, np.ndarray], int]:
-        """Step every env; store o_t, a_{t-1}, r_t. Next-step autoreset: after an episode ends
-        the following vector step returns the reset observation (its action is ignored, it does
-        not count as an env step). Returns the observations and the env steps taken."""
-        obs, reward, terminated, truncated, info = venv.step(action)
-        first = self._done.copy()
-        zeros = np.zeros(self.action_dim, np.float32)
-        for i in range(self.num_envs):
-            if first[i]:
-                self.replay.add(_index(obs, i), zeros, 0.0, True, False, env_index=i)
-                continue
-            self.replay.add(_index(obs, i), action[i], float(reward[i]), False,
-                            bool(terminated[i]), env_index=i)
-            self._ep_return[i] += float(reward[i])
-            if "success" in info and info.get("_success", np.ones(self.num_envs, bool))[i]:
-                self._ep_success[i] |= float(info["success"][i]) >= 1.0
-        taken = int((~first).sum())
-        self.env_steps += taken
-        done = np.logical_and(np.logical_or(terminated, truncated), ~first)
-        for i in np.flatnonzero(done):
-            self.episodes += 1
-            metrics = {"train/return": float(self._ep_return[i])}
-            if "success" in info:
-                metrics["train/success"] = float(self._ep_success[i])
-            self._log(metrics)
-            self._ep_return[i], self._ep_success[i] = 0.0, False
-        self._done = done
-        self._prev_action = np.where(first[:, None], 0.0, action).astype(np.float32)
-        self._first = first
-        self._obs = obs
-        return obs, taken
+    # ------------------------------------------------------------------------------ acting
+    def initial_state(self, num_envs: int = 1) -> ActorState:
+        """The actor's state before the first observation of ``num_envs`` environments."""
+        return ActorState(self.world_model.initial_filter(num_envs),
+                          torch.zeros(num_envs, self.action_dim),
+                          torch.ones(num_envs, dtype=torch.bool))
 
     @torch.no_grad()
-    def _act(self, obs: dict[str, np.ndarray], state: FilterState, prev_action: torch.Tensor,
-             is_first: torch.Tensor, sample: bool) -> np.ndarray:
-        """Filter one step (line 7) in place of ``state`` and pick the action (line 8)."""
-        new = self.world_model.filter_step(state, obs, prev_action, is_first)
-        state.z, state.s = new.z, new.s
+    def act(self, state: ActorState, obs: dict[str, np.ndarray], sample: bool = False
+            ) -> np.ndarray:
+        """Lines 7-8 for N envs: filter the observations ``obs`` (values [N, ...]) into
+        ``state`` (z_t, s_t) and return a_t ~ pi(a_t | s_t) float32 [N, A] (the actor's mode
+        unless ``sample``). ``state`` is advanced in place: a_t becomes its previous action and
+        the next observations continue the episodes (set ``is_first`` where one starts)."""
+        new = self.world_model.filter_step(state.filter, obs, state.prev_action, state.is_first)
+        state.filter.z, state.filter.s = new.z, new.s
         feat = self.world_model.rssm.feature(new.s)
         actor = self.behavior.actor
-        action = actor(feat).sample() if sample else actor.mode(feat)
-        return action.float().cpu().numpy()
+        action = (actor(feat).sample() if sample else actor.mode(feat)).float().cpu().numpy()
+        state.prev_action = torch.as_tensor(action)
+        state.is_first = torch.zeros_like(state.is_first)
+        return action
 
     def policy(self) -> ActorPolicy:
         """The actor's mode on one env, recurrent state inside; call ``.reset()`` per episode."""
@@ -517,9 +297,9 @@ class Finetuner:
 
     def close(self) -> None:
         """Close the environments and the run logger."""
-        if self._venv is not None:
-            self._venv.close()
-            self._venv = None
+        if self._driver is not None:
+            self._driver.close()
+            self._driver = None
         self.eval_env.close()
         if self._logger is not None:
             self._logger.close()
@@ -532,31 +312,6 @@ class Finetuner:
                 f"env_steps={self.env_steps}, updates={self.updates})")
 
 
-def read_weights(pretrained: str | Path | PretrainedInfo) -> PretrainedInfo:
-    """The config of pre-trained weights (read once), with a clear error when ``pretrained`` is
-    not a DRP pre-trained folder or name."""
-    try:
-        return read_pretrained(pretrained)
-    except (FileNotFoundError, TypeError, KeyError) as err:
-        raise ValueError(f"{pretrained} is not a DRP pre-trained checkpoint: {err}") from err
-    except ValueError as err:
-        raise ValueError(f"{pretrained} is not a usable DRP pre-trained checkpoint: {err}"
-                         ) from err
-
-
-def load_weights(info: PretrainedInfo, device: torch.device | str | None = None
-                 ) -> torch.nn.Module:
-    """The DRP bundle of ``info`` on ``device`` (its ``pretrained_info`` set)."""
-    try:
-        return load_pretrained(info, component="all", device=device or default_device())
-    except (FileNotFoundError, OSError, RuntimeError) as err:
-        raise ValueError(f"{info.source} is not a DRP pre-trained checkpoint: {err}") from err
-
-
 def _crossed(before: int, after: int, every: int) -> bool:
     """Whether a multiple of ``every`` lies in (before, after]."""
     return after // every > before // every
-
-
-def _index(obs: dict[str, np.ndarray], i: int) -> dict[str, np.ndarray]:
-    return {k: v[i] for k, v in obs.items()}

@@ -10,9 +10,11 @@ Reading a run folder takes its newest checkpoint whose files both load: a checkp
 file that is cut short or damaged is set aside (``<name>.corrupt``) with a warning naming it, and
 the previous pair is used (`drp_models.runtime.checkpoint.load_newest_good`).
 
-Resuming with arguments that differ from the stored run (`resume_changes`) is an error listing
-the differences, except for the bookkeeping fields of :data:`APPLIED_ON_RESUME`, which are applied
-and recorded in the run's ``resume_changes`` (config.json and the checkpoints).
+:func:`load_run` (:meth:`agents.finetuner.Finetuner.load`) rebuilds a run from its newest
+checkpoint. Resuming with arguments that differ from the stored run (`resume_changes`) is an
+error listing the differences, except for the bookkeeping fields of :data:`APPLIED_ON_RESUME`,
+which are applied and recorded in the run's ``resume_changes`` (config.json and the
+checkpoints).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 from agents.config import FinetuneConfig
 from agents.replay import ReplayBuffer
+from agents.variants import get_variant
 from drp_models.runtime.checkpoint import (
     capture_rng_state,
     checkpoint_path,
@@ -31,6 +34,8 @@ from drp_models.runtime.checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
+from drp_models.runtime.device import parse_device
+from drp_models.runtime.run_lock import RunLock
 
 if TYPE_CHECKING:
     from agents.finetuner import Finetuner
@@ -139,6 +144,38 @@ def read_run(path: str | Path, with_replay: bool = True, set_aside_bad: bool = T
     state, replay = load(path)
     logdir = path.parent.parent if path.parent.name == "checkpoints" else None
     return state, path, logdir, replay
+
+
+def load_run(cls: type[Finetuner], path: str | Path, device: Any = None,
+             with_replay: bool = True) -> Finetuner:
+    """The run of ``cls`` a checkpoint file or a run folder holds (see
+    :meth:`agents.finetuner.Finetuner.load`), its folder locked when its replay is read."""
+    device = parse_device(device)
+    given = Path(path)
+    folder = given if given.is_dir() else (
+        given.parent.parent if given.parent.name == "checkpoints" else None)
+    lock = RunLock(folder) if with_replay and folder is not None else None
+    try:
+        state, path, logdir, replay = read_run(path, with_replay=with_replay,
+                                               set_aside_bad=lock is not None)
+        variant = get_variant(state["variant"])
+        config = FinetuneConfig.from_dict(state["config"])
+        model = None
+        if state["model_config"] is not None:
+            from drp_models.config import config_from_dict
+            from drp_models.model import DRPModel
+
+            model = DRPModel(config_from_dict(state["model_config"]))
+        ft = cls(state["env_id"], config, variant, model, seed=state["seed"], logdir=logdir,
+                 num_envs=state["num_envs"], device=device,
+                 pretrained_source=state.get("pretrained_source"))
+        restore_run(ft, state, replay)
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        raise
+    ft._run_lock = lock
+    return ft
 
 
 def restore_run(ft: Finetuner, state: dict[str, Any], replay: ReplayBuffer | None) -> None:

@@ -1,13 +1,16 @@
-"""Checks of a fine-tuning run's settings against its environment, made before any training, and
-the explanation of a run that ended without an update."""
+"""Checks of a fine-tuning run's settings against its environment and its pre-trained model, made
+once, when the run is built, before any training; and the explanation of a run that ended
+without an update."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
 from agents.config import FinetuneConfig
+from agents.variants import Variant, check_observation_space, check_pretrained_config
+from drp_envs.atomic import TokenSpec
 
 if TYPE_CHECKING:
     from agents.finetuner import Finetuner
@@ -34,6 +37,43 @@ def check_episode_lengths(config: FinetuneConfig, env_id: str) -> None:
             raise ValueError(f"{name}={value} is longer than the episodes of {env_id} ({limit} "
                              f"steps), which end at {limit} whatever is asked; use {name} <= "
                              f"{limit}")
+
+
+def token_spec_for(config: FinetuneConfig, model: Any) -> TokenSpec | None:
+    """The tokens the run's environment must emit: those the model's DAE reads (None without a
+    model), at the config's image size, which must be the model's."""
+    if model is None:
+        return None
+    spec = TokenSpec.from_model(model.config)
+    if spec.image_size != config.image_size:
+        raise ValueError(f"the config's image_size is {config.image_size}, the pre-trained model "
+                         f"reads {spec.image_size} x {spec.image_size} frames")
+    return spec
+
+
+def check_env(env: gym.Env, env_id: str, config: FinetuneConfig, variant: Variant,
+              model: Any = None, source: str = "") -> None:
+    """``ValueError`` unless ``env`` emits what ``variant`` and ``model`` read: a Dict space with
+    pixels of the config's size (and the model's atomic-action tokens where the variant reads
+    them), a 1-D Box of actions; and unless the model (``source``: where it came from) is one
+    the variant can use."""
+    space = env.observation_space
+    check_observation_space(variant, space, env_id)
+    if model is not None:
+        info = getattr(model, "pretrained_info", None)
+        check_pretrained_config(variant, model.config, source,
+                                None if info is None else info.schedule)
+        if variant.needs_atomic:
+            TokenSpec.from_model(model.config).check_space(space, f"environment {env_id!r}")
+    actions = env.action_space
+    if not isinstance(actions, gym.spaces.Box) or len(actions.shape) != 1:
+        raise ValueError(f"{env_id!r} must have a 1-D Box action space, got {actions}")
+    size = config.image_size
+    if tuple(space.spaces["pixels"].shape) != (size, size, 3):
+        raise ValueError(
+            f"{env_id!r} emits pixels {tuple(space.spaces['pixels'].shape)}, the config "
+            f"expects ({size}, {size}, 3) (field image_size)"
+        )
 
 
 def no_update_reason(ft: Finetuner) -> str | None:

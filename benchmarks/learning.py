@@ -110,8 +110,8 @@ def run_one(args: argparse.Namespace, task: str, variant: str, seed: int) -> dic
 def random_baseline(args: argparse.Namespace, task: str, seed: int) -> dict:
     """A uniform random policy on the episodes the final evaluation of ``seed`` uses."""
     import drp_envs  # noqa: F401
+    from agents.driver import make_env
     from agents.evaluation import random_policy, run_episodes
-    from agents.finetuner import make_env
 
     env = make_env(task, max_episode_steps=args.episode_steps)
     try:

@@ -69,7 +69,7 @@ def worker(args: argparse.Namespace) -> dict:
         torch.set_num_threads(args.threads)
     from drp_models.config import get_preset
     from drp_models.model import DRPModel
-    from drp_models.pretrain import PretrainConfig
+    from drp_models.pretrain_config import PretrainConfig
     from drp_models.runtime.device import autocast, default_device
 
     overrides = {}

@@ -12,7 +12,8 @@ from drp_models.dae import DualAttentionEncoder
 from drp_models.latent_dynamics import LatentDynamicsModel
 from drp_models.mae import MotionMAE
 from drp_models.model import DRPModel
-from drp_models.pretrain import PretrainConfig, pretrain
+from drp_models.pretrain import pretrain
+from drp_models.pretrain_config import PretrainConfig
 from drp_models.pretrained import (
     PretrainedInfo,
     load_pretrained,

@@ -11,7 +11,7 @@ Every model hyperparameter of Table 5 (supplementary) and of the IPV setup DRP f
   image size stay at the paper values so that the same atomic-action data feeds both presets.
 
 The pre-training optimisation settings of Table 5 (T=25, batch 16, Adam lr 3e-4, 6e5 iterations)
-live in ``drp_models.pretrain.PretrainConfig``, so that a weights file's config describes the
+live in ``drp_models.pretrain_config.PretrainConfig``, so that a weights file's config describes the
 network only.
 """
 

@@ -17,14 +17,9 @@ from drp_envs.atomic import AtomicConfig
 from drp_envs.video import write_video
 from drp_models.config import DAEConfig, ImageConfig, ModelConfig, RSSMConfig, config_to_dict
 from drp_models.data.extract import extract_corpus
-from drp_models.pretrain import (
-    PretrainConfig,
-    add_command,
-    config_from_args,
-    main,
-    pretrain,
-    stages_at,
-)
+from drp_models.pretrain import pretrain
+from drp_models.pretrain_cli import add_command, config_from_args, main
+from drp_models.pretrain_config import PretrainConfig, stages_at
 from drp_models.pretrained import load_pretrained
 from drp_models.runtime.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
 from drp_models.runtime.run_folder import read_metrics

@@ -1,0 +1,148 @@
+"""The settings of one pre-training run (Algorithm 1): :class:`PretrainConfig`, the schedules of
+its two stages, and what a resumed run may change.
+
+Schedules:
+- ``"sequential"`` (the main paper): Deconstruct first (L_MAE, Eq. 5, only) for
+  ``deconstruct_fraction`` of the steps, then Recompose (L_dyn, Eq. 6).
+- ``"joint"``: L = mae_weight * L_MAE + L_dyn at every step.
+- ``"deconstruct"``: L_MAE only -- a DAE without dynamics pre-training (the "DRP w/o dyn."
+  ablation), its latent dynamics model left at initialisation.
+An action-free model (``action_source="none"``, the IPV baseline) has no a^agg to learn: it trains
+L_dyn only, whatever the schedule.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from drp_models.config import ModelConfig, config_from_dict, config_to_dict, get_preset
+
+# PretrainConfig fields a resumed run takes from the new arguments (how long it runs, how often it
+# logs and saves, where it runs); any other difference from the stored run is an error.
+APPLIED_ON_RESUME = ("steps", "log_every", "save_every", "keep_checkpoints", "progress",
+                     "device", "amp")
+SCHEDULES = ("sequential", "joint", "deconstruct")
+DECONSTRUCT = ("deconstruct",)
+RECOMPOSE = ("recompose",)
+JOINT = ("deconstruct", "recompose")
+
+# Ablations of the paper, as switches of the model config (Sections 11.1 and main paper).
+ABLATIONS: dict[str, tuple[str, str, Any]] = {
+    "no-coord-emb": ("dae", "use_coord_emb", False),  # DRP w/o Coord. Emb.
+    "no-temp-emb": ("dae", "use_temp_emb", False),  # DRP w/o Temp. Emb.
+    "no-intra": ("dae", "use_intra", False),  # w/o Intra-Atten
+    "no-inter": ("dae", "use_inter", False),  # w/o Inter-Atten
+    "global-flow": ("dae", "global_flow", True),  # Global Flow: one whole-field token per frame
+    "action-free": ("", "action_source", "none"),  # APV / IPV: action-free latent model
+    "context": ("", "context", True),  # IPV: its decoder reads a context frame (with action-free)
+}
+
+
+@dataclass
+class PretrainConfig:
+    """Everything one pre-training run needs; Table 5 values are the defaults."""
+
+    preset: str = "small"  # model preset ("small" | "paper"), used when model is None
+    model: ModelConfig | None = None  # explicit model config (overrides preset)
+    data: str | None = None  # raw video corpus or an atomic-action cache folder (drp extract)
+    cache_dir: str | None = None  # where raw videos are extracted (default: <logdir>-atomic)
+    seq_len: int = 25  # video segment length T (Table 5)
+    batch_size: int = 16  # clips per update, global over all DDP ranks (Table 5)
+    lr: float = 3e-4  # Adam learning rate (Table 5)
+    adam_eps: float = 1e-5  # Adam epsilon (IPV / DreamerV2)
+    grad_clip: float = 100.0  # global gradient-norm clip (IPV / DreamerV2)
+    steps: int = 600_000  # training iterations (Table 5: 6e5)
+    schedule: str = "sequential"  # one of SCHEDULES (above)
+    deconstruct_fraction: float = 0.5  # sequential: share of the steps spent on L_MAE only
+    log_every: int = 100  # steps between metrics.jsonl / TensorBoard entries (means over them)
+    save_every: int = 5000  # steps between checkpoints
+    keep_checkpoints: int = 2  # newest checkpoints kept on disk
+    seed: int = 0
+    amp: bool = True  # bf16 autocast on CUDA (never on CPU)
+    device: str | None = None  # default: cuda if available, else cpu
+    # fraction of each clip's frames whose image term of L_dyn (Eq. 6) is decoded: 1.0 is the
+    # paper's loss, below 1 an unbiased estimate at that fraction of the decoder's cost
+    decode_fraction: float = 1.0
+    fused_adam: bool = True  # PyTorch's fused Adam kernel where available (same update rule)
+    progress: bool = True  # tqdm progress bar (rank 0)
+
+    def __post_init__(self) -> None:
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        if not 0.0 <= self.deconstruct_fraction <= 1.0:
+            raise ValueError(
+                f"deconstruct_fraction must be in [0, 1], got {self.deconstruct_fraction}"
+            )
+        for name in ("seq_len", "batch_size", "steps", "log_every", "save_every",
+                     "keep_checkpoints"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"PretrainConfig.{name} must be an int >= 1, got {value!r}")
+        if not 0.0 < self.decode_fraction <= 1.0:
+            raise ValueError(f"PretrainConfig.decode_fraction must be in (0, 1], got "
+                             f"{self.decode_fraction}")
+        if self.lr <= 0 or self.adam_eps <= 0 or self.grad_clip <= 0:
+            raise ValueError("PretrainConfig.lr, adam_eps and grad_clip must be > 0")
+
+    def model_config(self) -> ModelConfig:
+        """The model config of the run: ``model`` if given, else the preset's."""
+        return self.model if self.model is not None else get_preset(self.preset)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form (the model config resolved), as written to the run's config.json."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "model"}
+        d["model"] = config_to_dict(self.model_config())
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PretrainConfig:
+        """Inverse of `to_dict`."""
+        d = dict(d)
+        model = d.pop("model", None)
+        return cls(**d, model=config_from_dict(model) if model is not None else None)
+
+
+def apply_ablation(cfg: ModelConfig, name: str) -> ModelConfig:
+    """A copy of ``cfg`` with one of `ABLATIONS` switched on."""
+    if name not in ABLATIONS:
+        raise ValueError(f"unknown ablation {name!r}; known: {', '.join(ABLATIONS)}")
+    part, key, value = ABLATIONS[name]
+    if part:
+        sub = dataclasses.replace(getattr(cfg, part), **{key: value})
+        return dataclasses.replace(cfg, **{part: sub})
+    return dataclasses.replace(cfg, **{key: value})
+
+
+def stages_at(cfg: PretrainConfig, model_cfg: ModelConfig, step: int) -> tuple[str, ...]:
+    """Which losses the update at ``step`` (0-based) optimizes under the run's schedule."""
+    if model_cfg.action_source == "none":
+        return RECOMPOSE  # the action-free baseline has no DAE to deconstruct with
+    if cfg.schedule == "joint":
+        return JOINT
+    if cfg.schedule == "deconstruct":
+        return DECONSTRUCT
+    return DECONSTRUCT if step < round(cfg.deconstruct_fraction * cfg.steps) else RECOMPOSE
+
+
+def resume_changes(stored: dict[str, Any], cfg: PretrainConfig, logdir: Path
+                   ) -> dict[str, tuple[Any, Any]]:
+    """``{field: (stored, given)}`` of the :data:`APPLIED_ON_RESUME` fields that ``cfg`` changes
+    in the stored run's config; any other difference raises ValueError listing them all."""
+    given = cfg.to_dict()
+    applied, problems = {}, []
+    for name in sorted(set(given) - {"model"}):
+        old, new = stored.get(name), given[name]
+        if old == new:
+            continue
+        if name in APPLIED_ON_RESUME:
+            applied[name] = (old, new)
+        else:
+            problems.append(f"{name}: run {old!r}, given {new!r}")
+    if problems:
+        raise ValueError(f"{logdir} holds a run that these arguments contradict "
+                         f"({'; '.join(problems)}): pass the run's values (its config.json) or "
+                         "use a new --logdir")
+    return applied
