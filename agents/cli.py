@@ -7,7 +7,7 @@ Each package registers its own subcommands; this module adds the fine-tuning one
     drp videos   ...   (drp_envs.sim_corpus) a video corpus rendered from the simulators
     drp pretrain ...   (drp_models.pretrain)   Algorithm 1
     drp finetune --env DRP/Reach-v0 --pretrained PATH --variant drp --steps N --seed S \
-                 --logdir DIR [--preset small|paper] [--num-envs N] [--set key=value ...]
+                 --logdir DIR [--preset small|paper] [--num-envs N] [--set [section.]field=value]
     drp eval     --checkpoint PATH [--env ID] --episodes 10 [--video out.mp4]
     drp plot     LOGDIR... --out curves.png [--metric eval/score] [--label-by name]
 
@@ -25,6 +25,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from drp_models.overrides import parse_assignments
 from drp_models.runtime.command_errors import (
     one_line_warnings,
     report,
@@ -49,17 +50,6 @@ class UsageError(ValueError):
 
 def _fail(command: str, message: str) -> int:
     return report(command, message)
-
-
-def parse_overrides(pairs: Sequence[str]) -> dict[str, str]:
-    """``["key=value", ...]`` -> ``{"key": "value"}`` (values stay strings; the config converts)."""
-    overrides: dict[str, str] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key.strip():
-            raise UsageError(f"--set expects key=value, got {pair!r}")
-        overrides[key.strip()] = value.strip()
-    return overrides
 
 
 def default_logdir(variant: str, env_id: str, seed: int) -> Path:
@@ -110,7 +100,7 @@ def _finetune(args: argparse.Namespace) -> int:
             raise UsageError(f"--num-envs must be >= 1, got {args.num_envs}")
         if args.eval_episodes < 1:
             raise UsageError(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
-        overrides = parse_overrides(args.set or [])
+        overrides = parse_assignments(args.set or [])
         _check_env_id(args.env)
         _check_device(args.device)
         seed = 0 if args.seed is None else args.seed
@@ -188,8 +178,9 @@ def _add_finetune(sub: argparse._SubParsersAction) -> None:
                         help="default small (a resumed run keeps its own)")
     parser.add_argument("--num-envs", type=int, default=None,
                         help="parallel training envs (default 1; a resumed run keeps its own)")
-    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
-                        help="override a FinetuneConfig field (repeatable)")
+    parser.add_argument("--set", action="append", metavar="[SECTION.]FIELD=VALUE",
+                        help="override a FinetuneConfig field, e.g. prefill=1000 or "
+                        "rssm.deter=200 (repeatable)")
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--device", default=None, help="cpu, cuda, ... (default: automatic)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")

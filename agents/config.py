@@ -3,7 +3,12 @@
 Every fine-tuning value of the paper's Table 5 is a named field whose default is the paper's
 value for Meta-World; :meth:`FinetuneConfig.for_env` switches to the DMCR values where the table
 differs (prefill, intrinsic weight, batch size) and adds the IPV facts DRP says it follows
-(`paper/notes.md`: KL balance 0.8, free nats 1.0 on DMCR, Adam eps 1e-5, grad clip 100, ...).
+(docs/paper.md: KL balance 0.8, free nats 1.0 on DMCR, Adam eps 1e-5, grad clip 100, ...).
+
+The Action-Specific Dynamics Model's RSSM is the section ``rssm`` (a
+:class:`drp_models.config.RSSMConfig`, the same class as the pre-trained model's). Presets,
+benchmark defaults and overrides are all assignments of the one syntax of
+:mod:`drp_models.overrides`: ``field=value`` and ``rssm.field=value``.
 
 Presets (``for_env(env_id, preset)``):
 
@@ -20,10 +25,11 @@ Presets (``for_env(env_id, preset)``):
 from __future__ import annotations
 
 import dataclasses
-import types
-import typing
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field
 from typing import Any
+
+from drp_models.config import RSSMConfig
+from drp_models.overrides import override
 
 BENCHMARKS = ("metaworld", "dmcr")
 PRESETS = ("paper", "small", "tiny")
@@ -59,9 +65,7 @@ class FinetuneConfig:
     critic_lr: float = 8e-5  # critic (Adam)
     eval_episodes: int = 10
 
-    # --- IPV facts (paper/notes.md) ---------------------------------------------------------
-    kl_balance: float = 0.8
-    free_nats: float = 0.0  # 1.0 DMCR, 0 Meta-World
+    # --- IPV facts (docs/paper.md) -----------------------------------------------------------
     adam_eps: float = 1e-5
     grad_clip: float = 100.0
     warmup_updates: int = 100
@@ -83,10 +87,8 @@ class FinetuneConfig:
     agg_window: int = 25  # a^agg reads its episode's block of this many steps (pre-training T)
 
     # --- Action-Specific Dynamics Model (Eq. 9) --------------------------------------------
-    deter: int = 1024
-    hidden: int = 1024
-    stoch: int = 32
-    classes: int = 32
+    # its RSSM: IPV sizes, KL balance 0.8, free nats 1.0 on DMCR (BENCHMARK_DEFAULTS), 0 else
+    rssm: RSSMConfig = field(default_factory=RSSMConfig)
     reward_layers: int = 4
     reward_units: int = 400
     cnn_depth: int = 48  # context encoder / decoder (and the scratch image encoder)
@@ -137,7 +139,7 @@ class FinetuneConfig:
         if self.benchmark not in BENCHMARKS:
             raise ValueError(f"benchmark must be one of {BENCHMARKS}, got {self.benchmark!r}")
         positive = ("seq_len", "replay_capacity", "train_every", "horizon", "batch_size",
-                    "eval_episodes", "deter", "hidden", "stoch", "classes", "adapter_dim",
+                    "eval_episodes", "adapter_dim",
                     "adapter_group_dim", "adapter_heads", "cnn_depth", "actor_layers",
                     "actor_units", "critic_layers", "critic_units", "reward_units",
                     "target_update_every", "eval_every", "checkpoint_every", "log_every")
@@ -172,16 +174,17 @@ class FinetuneConfig:
     def for_env(cls, env_id: str, preset: str = "small", **overrides: Any) -> FinetuneConfig:
         """The benchmark's Table 5 defaults for ``env_id``, then ``preset``, then ``overrides``.
 
-        Overrides may be strings (as from a command line ``--set key=value``): they are converted
-        to the field's type. An unknown field or preset raises ``ValueError``.
+        ``overrides`` are ``field=value`` assignments, the fields of the ``rssm`` section as
+        ``**{"rssm.deter": 200}``; values may be strings (as from a command line ``--set
+        key=value``), read by the field's type (:mod:`drp_models.overrides`). An unknown field
+        or preset raises ``ValueError``.
         """
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")
         benchmark = benchmark_of(env_id)
-        values: dict[str, Any] = {"benchmark": benchmark, **BENCHMARK_DEFAULTS[benchmark]}
-        values.update(_PRESET_FIELDS[preset])
-        values.update(_coerce_overrides(overrides))
-        return cls(**values)
+        values: dict[str, Any] = {"benchmark": benchmark, **BENCHMARK_DEFAULTS[benchmark],
+                                  **_PRESET_FIELDS[preset], **overrides}
+        return override(cls(), values, where="")
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable dict of every field."""
@@ -189,21 +192,30 @@ class FinetuneConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> FinetuneConfig:
-        """Inverse of :meth:`to_dict` (unknown keys raise ``ValueError``)."""
-        return cls(**_coerce_overrides(values))
+        """Inverse of :meth:`to_dict` (unknown keys raise ``ValueError``); reads the configs of
+        runs saved before the ``rssm`` section too, whose RSSM fields were top-level."""
+        values = dict(values)
+        rssm = dict(values.pop("rssm", None) or {})
+        rssm.update({key: values.pop(key) for key in LEGACY_RSSM_FIELDS if key in values})
+        return override(cls(), {**values, **{f"rssm.{k}": v for k, v in rssm.items()}},
+                        where="")
+
+
+# Fields of the ASDM's RSSM that configs of earlier versions held at the top level.
+LEGACY_RSSM_FIELDS = ("deter", "hidden", "stoch", "classes", "kl_balance", "free_nats")
 
 
 # Values of Table 5 / IPV that differ between the two benchmarks.
 BENCHMARK_DEFAULTS: dict[str, dict[str, Any]] = {
-    "metaworld": {"prefill": 5000, "intrinsic_weight": 1.0, "batch_size": 50, "free_nats": 0.0,
-                  "use_image_embed": False},
-    "dmcr": {"prefill": 1000, "intrinsic_weight": 0.1, "batch_size": 16, "free_nats": 1.0,
+    "metaworld": {"prefill": 5000, "intrinsic_weight": 1.0, "batch_size": 50,
+                  "rssm.free_nats": 0.0, "use_image_embed": False},
+    "dmcr": {"prefill": 1000, "intrinsic_weight": 0.1, "batch_size": 16, "rssm.free_nats": 1.0,
              "use_image_embed": True},
 }
 
 # The only fields the "small" preset changes (on top of the benchmark's defaults).
 SMALL_PRESET: dict[str, Any] = {
-    "deter": 200, "hidden": 200, "stoch": 16, "classes": 16,
+    "rssm.deter": 200, "rssm.hidden": 200, "rssm.stoch": 16, "rssm.classes": 16,
     "actor_layers": 2, "actor_units": 200, "critic_layers": 2, "critic_units": 200,
     "reward_layers": 2, "reward_units": 200,
     "cnn_depth": 16, "adapter_dim": 200, "adapter_group_dim": 32, "adapter_heads": 4,
@@ -215,7 +227,7 @@ SMALL_PRESET: dict[str, Any] = {
 
 # Smoke-test sizes (tests, CI): every network a few units wide, a batch of 2 short sequences.
 TINY_PRESET: dict[str, Any] = {
-    "deter": 16, "hidden": 16, "stoch": 4, "classes": 4, "cnn_depth": 4,
+    "rssm.deter": 16, "rssm.hidden": 16, "rssm.stoch": 4, "rssm.classes": 4, "cnn_depth": 4,
     "reward_units": 16, "reward_layers": 1, "actor_units": 16, "actor_layers": 1,
     "critic_units": 16, "critic_layers": 1, "adapter_dim": 16, "adapter_group_dim": 8,
     "adapter_heads": 2, "context_heads": 2, "horizon": 3, "batch_size": 2, "seq_len": 4,
@@ -242,46 +254,6 @@ def benchmark_of(env_id: str) -> str:
     spec = gym.registry.get(env_id)
     entry = str(getattr(spec, "entry_point", "")) if spec is not None else ""
     return "metaworld" if "metaworld" in entry.lower() else "dmcr"
-
-
-def _field_types() -> dict[str, Any]:
-    hints = typing.get_type_hints(FinetuneConfig)
-    return {f.name: hints[f.name] for f in fields(FinetuneConfig)}
-
-
-def _coerce(name: str, kind: Any, value: Any) -> Any:
-    """Convert a string ``value`` to the field type ``kind`` (other values pass through)."""
-    if not isinstance(value, str):
-        return value
-    optional = isinstance(kind, types.UnionType) and type(None) in typing.get_args(kind)
-    if optional:
-        if value.lower() in ("none", "null", ""):
-            return None
-        kind = next(a for a in typing.get_args(kind) if a is not type(None))
-    try:
-        if kind is bool:
-            if value.lower() in ("1", "true", "yes", "on"):
-                return True
-            if value.lower() in ("0", "false", "no", "off"):
-                return False
-            raise ValueError(value)
-        if kind is int:
-            return int(float(value)) if "e" in value.lower() else int(value)
-        if kind is float:
-            return float(value)
-    except ValueError as err:
-        raise ValueError(f"config field {name!r} expects {kind.__name__}, got {value!r}") from err
-    return value
-
-
-def _coerce_overrides(overrides: dict[str, Any]) -> dict[str, Any]:
-    kinds = _field_types()
-    unknown = sorted(set(overrides) - set(kinds))
-    if unknown:
-        raise ValueError(
-            f"unknown FinetuneConfig field(s) {unknown}; valid fields: {sorted(kinds)}"
-        )
-    return {k: _coerce(k, kinds[k], v) for k, v in overrides.items()}
 
 
 __all__ = ["BENCHMARKS", "PRESETS", "SMALL_PRESET", "TINY_PRESET", "BENCHMARK_DEFAULTS",

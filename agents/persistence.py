@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 from agents.config import FinetuneConfig
 from agents.replay import ReplayBuffer
 from agents.variants import get_variant
+from drp_models.overrides import flatten, override
 from drp_models.runtime.checkpoint import (
     capture_rng_state,
     checkpoint_path,
@@ -237,12 +238,12 @@ def resume_changes(
         given = getattr(pretrained, "source", pretrained)
         problems.append(f"pretrained: run {ft.pretrained_source}, given {given}")
     overrides = dict(overrides or {})
-    stored = ft.config.to_dict()
+    stored = flatten(ft.config.to_dict())  # dotted keys, as overrides name them
     if preset is not None:
-        given = FinetuneConfig.for_env(ft.env_id, preset, **overrides).to_dict()
+        given = flatten(FinetuneConfig.for_env(ft.env_id, preset, **overrides).to_dict())
         compared = sorted(given)
     else:
-        given = FinetuneConfig.from_dict({**stored, **overrides}).to_dict()
+        given = flatten(override(ft.config, overrides, where="").to_dict())
         compared = sorted(overrides)
     applied: dict[str, tuple[Any, Any]] = {}
     fields = []

@@ -40,15 +40,7 @@ from typing import Any
 from gymnasium import spaces
 
 from drp_envs.atomic import ATOMIC_KEYS
-
-# The DAE switches of drp_models.config.DAEConfig and their values in a full DRP model.
-DAE_SWITCHES: dict[str, bool] = {
-    "use_coord_emb": True,
-    "use_temp_emb": True,
-    "use_intra": True,
-    "use_inter": True,
-    "global_flow": False,
-}
+from drp_models.config import ABLATIONS, DAE_SWITCHES
 
 
 @dataclass(frozen=True)
@@ -118,8 +110,13 @@ _ACTION_FREE = {"action_source": "none", "adapter": "identity", "decoder": "pret
                 "needs_atomic": False}
 
 
-def _dae_ablation(name: str, label: str, **switches: bool) -> Variant:
-    return Variant(name, f"{label}: DAE pre-trained without it", dae_switches=switches,
+def _dae_switches(ablation: str) -> dict[str, bool]:
+    """The DAE switches of one of the model's ablations (drp_models.config.ABLATIONS)."""
+    return {key.removeprefix("dae."): value for key, value in ABLATIONS[ablation].items()}
+
+
+def _dae_ablation(name: str, label: str) -> Variant:
+    return Variant(name, f"{label}: DAE pre-trained without it", dae_switches=_dae_switches(name),
                    weights=f"drp-small-sim-{name}")
 
 
@@ -139,12 +136,12 @@ VARIANTS: dict[str, Variant] = {
         Variant("no-dyn", "DRP w/o dyn.: DAE pre-trained with L_MAE only, latent dynamics "
                 "model initialised afresh", schedule="deconstruct", reinit_dynamics=True,
                 weights="drp-small-sim-mae"),
-        _dae_ablation("no-coord-emb", "DRP w/o Coord. Emb.", use_coord_emb=False),
-        _dae_ablation("no-temp-emb", "DRP w/o Temp. Emb.", use_temp_emb=False),
-        _dae_ablation("no-intra", "w/o Intra-Atten", use_intra=False),
-        _dae_ablation("no-inter", "w/o Inter-Atten", use_inter=False),
+        _dae_ablation("no-coord-emb", "DRP w/o Coord. Emb."),
+        _dae_ablation("no-temp-emb", "DRP w/o Temp. Emb."),
+        _dae_ablation("no-intra", "w/o Intra-Atten"),
+        _dae_ablation("no-inter", "w/o Inter-Atten"),
         Variant("global-flow", "Global Flow: one whole-frame flow token per frame",
-                dae_switches={"global_flow": True}, weights="drp-small-sim-global-flow"),
+                dae_switches=_dae_switches("global-flow"), weights="drp-small-sim-global-flow"),
         Variant("mlp-adapter", "DRP MLP Projection: the Adapter replaced by an MLP projection",
                 adapter="mlp"),
     )

@@ -39,7 +39,7 @@ from agents.aggregation import BlockWindows, episode_blocks, sequence_blocks, st
 from agents.config import FinetuneConfig
 from agents.variants import Variant
 from drp_envs.atomic import ATOMIC_KEYS
-from drp_models.config import ImageConfig, RSSMConfig
+from drp_models.config import ImageConfig
 from drp_models.context import ContextDecoder, ContextEncoder
 from drp_models.latent_dynamics import sample_frames, select_frames
 from drp_models.networks import MLP, ConvEncoder, image_nll
@@ -134,17 +134,15 @@ class WorldModel(nn.Module):
             self.encoder = ConvEncoder(self.image_cfg)
             embed_dim = self.encoder.embed_dim
 
-        rssm_cfg = RSSMConfig(deter=config.deter, hidden=config.hidden, stoch=config.stoch,
-                              classes=config.classes, kl_balance=config.kl_balance,
-                              free_nats=config.free_nats)
-        self.rssm = RSSM(rssm_cfg, embed_dim, action_dim)
+        self.rssm = RSSM(config.rssm, embed_dim, action_dim)
         if variant.decoder == "pretrained":  # APV / IPV: the pre-trained decoder (and context)
             dynamics = self.pretrained.dynamics
             if dynamics.rssm.feature_dim != self.rssm.feature_dim:
                 raise ValueError(
                     f"variant {variant.name!r} decodes the ASDM's feature with the pre-trained "
                     f"decoder, which reads {dynamics.rssm.feature_dim} values; the ASDM's is "
-                    f"{self.rssm.feature_dim} (set deter/stoch/classes to the model's)")
+                    f"{self.rssm.feature_dim} (set rssm.deter, rssm.stoch and rssm.classes to "
+                    "the model's)")
             self.decoder: nn.Module = dynamics.decoder
             self.context_encoder: nn.Module | None = dynamics.context_encoder
         else:
@@ -364,7 +362,7 @@ class WorldModel(nn.Module):
             metrics["wm/intrinsic_bonus"] = float(bonus.mean())
         reward_pred = self.reward(feat).squeeze(-1).float()
         loss_reward = (0.5 * (reward_pred - target) ** 2).mean()  # unit-variance Gaussian
-        loss_kl, kl = self.rssm.kl_loss(post, prior, cfg.kl_balance, cfg.free_nats)
+        loss_kl, kl = self.rssm.kl_loss(post, prior)  # balance and free nats of config.rssm
         # every term is a per-step mean over [B, T] (Eq. 9's sum over t divided by T)
         loss = loss_image + cfg.beta_r * loss_reward + cfg.beta_s * loss_kl
         metrics.update({"wm/loss_image": float(loss_image.detach()),

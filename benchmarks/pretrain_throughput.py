@@ -69,8 +69,14 @@ def worker(args: argparse.Namespace) -> dict:
         torch.set_num_threads(args.threads)
     from drp_models.config import get_preset
     from drp_models.model import DRPModel
-    from drp_models.pretrain_config import PretrainConfig
-    from drp_models.runtime.device import autocast, default_device
+
+    try:  # the modules of this tree (they moved in the drp_models split)
+        from drp_models.pretrain_config import PretrainConfig
+        from drp_models.runtime.device import autocast, default_device
+    except ImportError:
+        from drp_models.device import autocast, default_device
+
+        from drp_models.pretrain import PretrainConfig
 
     overrides = {}
     for pair in args.set or []:

@@ -21,6 +21,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from drp_models.overrides import override
+
 ActionSource = Literal["mat", "none"]
 ACTION_SOURCES: tuple[str, ...] = ("mat", "none")
 
@@ -169,6 +171,32 @@ class ModelConfig:
     def action_dim(self) -> int:
         """Width of the RSSM action input: the DAE width for "mat", 0 for action-free."""
         return self.dae.dim if self.action_source == "mat" else 0
+
+
+# The paper's ablations of the pre-trained model (Section 11.1 and the main paper), each as the
+# assignments (drp_models.overrides) that switch it on: `drp pretrain --ablation NAME`, and the
+# fine-tuning variants of the same names (agents/variants.py), read them here.
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "no-coord-emb": {"dae.use_coord_emb": False},  # DRP w/o Coord. Emb.
+    "no-temp-emb": {"dae.use_temp_emb": False},  # DRP w/o Temp. Emb.
+    "no-intra": {"dae.use_intra": False},  # w/o Intra-Atten
+    "no-inter": {"dae.use_inter": False},  # w/o Inter-Atten
+    "global-flow": {"dae.global_flow": True},  # Global Flow: one whole-field token per frame
+    "action-free": {"action_source": "none"},  # APV / IPV: action-free latent model
+    "context": {"context": True},  # IPV: its decoder reads a context frame (with action-free)
+}
+# The DAE switches the ablations turn, at their values in the full DRP model.
+DAE_SWITCHES: dict[str, bool] = {
+    key.removeprefix("dae."): getattr(DAEConfig(), key.removeprefix("dae."))
+    for switches in ABLATIONS.values() for key in switches if key.startswith("dae.")
+}
+
+
+def apply_ablation(cfg: ModelConfig, name: str) -> ModelConfig:
+    """A copy of ``cfg`` with one of `ABLATIONS` switched on."""
+    if name not in ABLATIONS:
+        raise ValueError(f"unknown ablation {name!r}; known: {', '.join(ABLATIONS)}")
+    return override(cfg, ABLATIONS[name], where=f"ablation {name}:")
 
 
 def _small() -> ModelConfig:

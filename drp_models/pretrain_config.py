@@ -29,45 +29,63 @@ DECONSTRUCT = ("deconstruct",)
 RECOMPOSE = ("recompose",)
 JOINT = ("deconstruct", "recompose")
 
-# Ablations of the paper, as switches of the model config (Sections 11.1 and main paper).
-ABLATIONS: dict[str, tuple[str, str, Any]] = {
-    "no-coord-emb": ("dae", "use_coord_emb", False),  # DRP w/o Coord. Emb.
-    "no-temp-emb": ("dae", "use_temp_emb", False),  # DRP w/o Temp. Emb.
-    "no-intra": ("dae", "use_intra", False),  # w/o Intra-Atten
-    "no-inter": ("dae", "use_inter", False),  # w/o Inter-Atten
-    "global-flow": ("dae", "global_flow", True),  # Global Flow: one whole-field token per frame
-    "action-free": ("", "action_source", "none"),  # APV / IPV: action-free latent model
-    "context": ("", "context", True),  # IPV: its decoder reads a context frame (with action-free)
-}
-
 
 @dataclass
 class PretrainConfig:
-    """Everything one pre-training run needs; Table 5 values are the defaults."""
+    """Everything one pre-training run needs; Table 5 values are the defaults.
 
-    preset: str = "small"  # model preset ("small" | "paper"), used when model is None
-    model: ModelConfig | None = None  # explicit model config (overrides preset)
-    data: str | None = None  # raw video corpus or an atomic-action cache folder (drp extract)
-    cache_dir: str | None = None  # where raw videos are extracted (default: <logdir>-atomic)
-    seq_len: int = 25  # video segment length T (Table 5)
-    batch_size: int = 16  # clips per update, global over all DDP ranks (Table 5)
-    lr: float = 3e-4  # Adam learning rate (Table 5)
-    adam_eps: float = 1e-5  # Adam epsilon (IPV / DreamerV2)
-    grad_clip: float = 100.0  # global gradient-norm clip (IPV / DreamerV2)
-    steps: int = 600_000  # training iterations (Table 5: 6e5)
-    schedule: str = "sequential"  # one of SCHEDULES (above)
-    deconstruct_fraction: float = 0.5  # sequential: share of the steps spent on L_MAE only
-    log_every: int = 100  # steps between metrics.jsonl / TensorBoard entries (means over them)
-    save_every: int = 5000  # steps between checkpoints
-    keep_checkpoints: int = 2  # newest checkpoints kept on disk
+    ``drp pretrain`` has an option for each field but ``model`` (``--seq-len``, ``--amp`` /
+    ``--no-amp``, ...), with these texts as its help (drp_models.overrides.add_field_options);
+    the model config comes from ``--preset``, ``--ablation`` and ``--set section.field=value``.
+
+    Attributes:
+        preset: model preset ("small" or "paper"), used when ``model`` is None.
+        model: an explicit model config (overrides ``preset``).
+        data: a raw video corpus, or an atomic-action cache folder (drp extract).
+        cache_dir: where raw videos are extracted (default: <logdir>-atomic).
+        seq_len: video segment length T (Table 5).
+        batch_size: clips per update, global over all DDP ranks (Table 5).
+        lr: Adam learning rate (Table 5).
+        adam_eps: Adam epsilon (IPV / DreamerV2).
+        grad_clip: global gradient-norm clip (IPV / DreamerV2).
+        steps: training iterations (Table 5: 6e5).
+        schedule: the order of the two losses: sequential, joint or deconstruct
+            (drp_models.pretrain_config).
+        deconstruct_fraction: sequential: the share of the steps spent on L_MAE only.
+        log_every: steps between metrics.jsonl / TensorBoard entries (means over them).
+        save_every: steps between checkpoints.
+        keep_checkpoints: newest checkpoints kept on disk.
+        seed: seeds the weights, the masking and the clip sampler.
+        amp: bf16 autocast on CUDA (never on CPU).
+        device: default: cuda if available, else cpu.
+        decode_fraction: fraction of each clip's frames whose image term of L_dyn (Eq. 6) is
+            decoded: 1.0 is the paper's loss, below 1 an unbiased estimate at that fraction of
+            the decoder's cost.
+        fused_adam: PyTorch's fused Adam kernel where available (the same update rule).
+        progress: a tqdm progress bar (rank 0).
+    """
+
+    preset: str = "small"
+    model: ModelConfig | None = None
+    data: str | None = None
+    cache_dir: str | None = None
+    seq_len: int = 25
+    batch_size: int = 16
+    lr: float = 3e-4
+    adam_eps: float = 1e-5
+    grad_clip: float = 100.0
+    steps: int = 600_000
+    schedule: str = "sequential"
+    deconstruct_fraction: float = 0.5
+    log_every: int = 100
+    save_every: int = 5000
+    keep_checkpoints: int = 2
     seed: int = 0
-    amp: bool = True  # bf16 autocast on CUDA (never on CPU)
-    device: str | None = None  # default: cuda if available, else cpu
-    # fraction of each clip's frames whose image term of L_dyn (Eq. 6) is decoded: 1.0 is the
-    # paper's loss, below 1 an unbiased estimate at that fraction of the decoder's cost
+    amp: bool = True
+    device: str | None = None
     decode_fraction: float = 1.0
-    fused_adam: bool = True  # PyTorch's fused Adam kernel where available (same update rule)
-    progress: bool = True  # tqdm progress bar (rank 0)
+    fused_adam: bool = True
+    progress: bool = True
 
     def __post_init__(self) -> None:
         if self.schedule not in SCHEDULES:
@@ -103,17 +121,6 @@ class PretrainConfig:
         d = dict(d)
         model = d.pop("model", None)
         return cls(**d, model=config_from_dict(model) if model is not None else None)
-
-
-def apply_ablation(cfg: ModelConfig, name: str) -> ModelConfig:
-    """A copy of ``cfg`` with one of `ABLATIONS` switched on."""
-    if name not in ABLATIONS:
-        raise ValueError(f"unknown ablation {name!r}; known: {', '.join(ABLATIONS)}")
-    part, key, value = ABLATIONS[name]
-    if part:
-        sub = dataclasses.replace(getattr(cfg, part), **{key: value})
-        return dataclasses.replace(cfg, **{part: sub})
-    return dataclasses.replace(cfg, **{key: value})
 
 
 def stages_at(cfg: PretrainConfig, model_cfg: ModelConfig, step: int) -> tuple[str, ...]:

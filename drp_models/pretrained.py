@@ -32,6 +32,7 @@ from safetensors.torch import load_file
 from safetensors.torch import save as safetensors_bytes
 
 from drp_models.config import ModelConfig, config_from_dict, config_to_dict
+from drp_models.overrides import flatten
 from drp_models.runtime.atomic_write import CorruptFileError, write_bytes, write_text
 from drp_models.runtime.device import default_device
 
@@ -103,20 +104,9 @@ def resolve_pretrained(name_or_path: str | Path) -> Path:
     )
 
 
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in d.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            out.update(_flatten(value, name + "."))
-        else:
-            out[name] = value
-    return out
-
-
 def config_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
     """Fields where two config dicts differ, as 'dae.dim: 64 != 256' (nested keys dotted)."""
-    fa, fb = _flatten(a), _flatten(b)
+    fa, fb = flatten(a), flatten(b)
     diffs = []
     for key in sorted(set(fa) | set(fb)):
         va, vb = fa.get(key, "<absent>"), fb.get(key, "<absent>")

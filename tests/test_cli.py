@@ -4,8 +4,9 @@ import argparse
 
 import pytest
 
-from agents.cli import build_parser, main, parse_overrides
+from agents.cli import build_parser, main
 from agents.variants import VARIANTS
+from drp_models.overrides import parse_assignments
 from drp_models.runtime.run_folder import RunLogger
 
 
@@ -50,8 +51,8 @@ def test_bad_input_exits_2_with_one_line(argv, needle, capsys):
 
 
 def test_parse_overrides():
-    assert parse_overrides(["prefill=50", "batch_size = 4"]) == {"prefill": "50",
-                                                                "batch_size": "4"}
+    assert parse_assignments(["prefill=50", "batch_size = 4", "rssm.deter=8"]) == {
+        "prefill": "50", "batch_size": "4", "rssm.deter": "8"}
 
 
 def test_no_command_prints_help_and_exits_2(capsys):

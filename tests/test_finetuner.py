@@ -25,18 +25,30 @@ TINY = dict(preset="tiny", seq_len=6, replay_capacity=2000, episode_steps=25,
 def test_for_env_picks_benchmark_defaults():
     mw = FinetuneConfig.for_env("DRP/Reach-v0", "paper")
     dmc = FinetuneConfig.for_env("DRP/WalkerRun-v0", "paper")
-    assert (mw.benchmark, mw.prefill, mw.intrinsic_weight, mw.batch_size, mw.free_nats) == (
+    assert (mw.benchmark, mw.prefill, mw.intrinsic_weight, mw.batch_size, mw.rssm.free_nats) == (
         "metaworld", 5000, 1.0, 50, 0.0)
-    assert (dmc.benchmark, dmc.prefill, dmc.intrinsic_weight, dmc.batch_size, dmc.free_nats) == (
+    assert (dmc.benchmark, dmc.prefill, dmc.intrinsic_weight, dmc.batch_size,
+            dmc.rssm.free_nats) == (
         "dmcr", 1000, 0.1, 16, 1.0)
-    assert (mw.deter, mw.stoch, mw.classes, mw.actor_units, mw.actor_layers) == (1024, 32, 32,
-                                                                                  400, 4)
+    assert (mw.rssm.deter, mw.rssm.stoch, mw.rssm.classes, mw.actor_units,
+            mw.actor_layers) == (1024, 32, 32, 400, 4)
     small = FinetuneConfig.for_env("DRP/Reach-v0", "small", seq_len="12", amp="false")
-    assert (small.deter, small.seq_len, small.amp, small.horizon) == (200, 12, False, 15)
-    with pytest.raises(ValueError, match="unknown FinetuneConfig field"):
+    assert (small.rssm.deter, small.seq_len, small.amp, small.horizon) == (200, 12, False, 15)
+    assert FinetuneConfig.for_env("DRP/Reach-v0", "small", **{"rssm.deter": "64"}).rssm.deter == 64
+    with pytest.raises(ValueError, match="unknown field of FinetuneConfig"):
         FinetuneConfig.for_env("DRP/Reach-v0", "small", nonsense=1)
     with pytest.raises(ValueError, match="unknown preset"):
         FinetuneConfig.for_env("DRP/Reach-v0", "huge")
+
+
+def test_configs_saved_before_the_rssm_section_still_load():
+    cfg = FinetuneConfig.for_env("DRP/WalkerRun-v0", "small")
+    old = cfg.to_dict()
+    rssm = old.pop("rssm")
+    old.update({k: rssm[k] for k in ("deter", "hidden", "stoch", "classes", "kl_balance",
+                                     "free_nats")})  # the flat fields of earlier versions
+    assert FinetuneConfig.from_dict(old) == cfg
+    assert FinetuneConfig.from_dict(cfg.to_dict()) == cfg
 
 
 def test_run_episodes_scores_success_rate_for_metaworld():

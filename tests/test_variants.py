@@ -53,8 +53,9 @@ def build(name: str, env: str = "DRP/Reach-v0", **overrides) -> WorldModel:
     cfg = FinetuneConfig.for_env(env, "tiny", **{**TINY, **overrides})
     if variant.decoder == "pretrained":  # the ASDM must be the size of the pre-trained RSSM
         r = model.config.rssm
-        cfg = dataclasses.replace(cfg, deter=r.deter, hidden=r.hidden, stoch=r.stoch,
-                                  classes=r.classes, cnn_depth=model.config.image.cnn_depth)
+        rssm = dataclasses.replace(cfg.rssm, deter=r.deter, hidden=r.hidden, stoch=r.stoch,
+                                   classes=r.classes)
+        cfg = dataclasses.replace(cfg, rssm=rssm, cnn_depth=model.config.image.cnn_depth)
     return WorldModel(cfg, variant, 4, model, seed=0)
 
 
