@@ -1,11 +1,14 @@
 """The project-wide ``drp`` command line.
 
-Each package registers its own subcommands; this module adds the fine-tuning ones::
+Each package's module registers its own subcommands (imported by name below); this module adds
+the fine-tuning ones::
 
-    drp preview  ...   (drp_envs.cli)          render an environment and its atomic actions
-    drp extract  ...   (drp_models.data.extract)    atomic-action cache of a video corpus
-    drp videos   ...   (drp_envs.sim_corpus) a video corpus rendered from the simulators
-    drp pretrain ...   (drp_models.pretrain)   Algorithm 1
+    drp preview   ...  (drp_envs.cli)              render an environment and its atomic actions
+    drp extract   ...  (drp_models.data.extract)   atomic-action cache of a video corpus
+    drp videos    ...  (drp_envs.sim_corpus)       a video corpus rendered from the simulators
+    drp pretrain  ...  (drp_models.pretrain_cli)   Algorithm 1
+    drp visualize ...  (drp_models.visualize)      Figures 14-16 of a pre-trained model
+    drp demo      ...  (agents.demo)               a short fine-tuning run from shipped weights
     drp finetune --env DRP/Reach-v0 --pretrained PATH --variant drp --steps N --seed S \
                  --logdir DIR [--preset small|paper] [--num-envs N] [--set [section.]field=value]
     drp eval     --checkpoint PATH [--env ID] --episodes 10 [--video out.mp4]
@@ -19,28 +22,22 @@ before any training.
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from agents import demo
+from drp_envs import cli as env_commands
+from drp_envs import sim_corpus
+from drp_models import pretrain_cli, visualize
+from drp_models.data import extract
 from drp_models.overrides import parse_assignments
 from drp_models.runtime.command_errors import (
     one_line_warnings,
     report,
     report_interrupt,
     user_error_message,
-)
-
-# (module, function) pairs that register other packages' subcommands.
-EXTERNAL_COMMANDS: tuple[tuple[str, str], ...] = (
-    ("drp_envs.cli", "add_commands"),
-    ("drp_models.data.extract", "add_command"),
-    ("drp_envs.sim_corpus", "add_command"),
-    ("drp_models.pretrain_cli", "add_command"),
-    ("drp_models.visualize", "add_command"),
-    ("agents.demo", "add_command"),
 )
 
 
@@ -309,8 +306,12 @@ def build_parser() -> argparse.ArgumentParser:
         prog="drp", description="DRP: RL pre-training from videos (Deconstruct-Recompose)."
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for module_name, function in EXTERNAL_COMMANDS:
-        getattr(importlib.import_module(module_name), function)(sub)
+    env_commands.add_commands(sub)
+    extract.add_command(sub)
+    sim_corpus.add_command(sub)
+    pretrain_cli.add_command(sub)
+    visualize.add_command(sub)
+    demo.add_command(sub)
     _add_finetune(sub)
     _add_eval(sub)
     _add_plot(sub)
