@@ -124,13 +124,12 @@ class FinetuneConfig:
     eval_episode_steps: int | None = None  # override the evaluation episode length
     amp: bool = True  # bf16 autocast on CUDA (and on CPU where cpu_bf16 says)
     # bf16 autocast of imagination + actor-critic on CPUs with native bf16 (AMX / AVX512-BF16;
-    # ignored elsewhere). Measured: the behaviour update ~1.5x faster; the world model's convs,
-    # attention and small recurrent steps are slower in bf16 on CPU, so they stay float32.
+    # ignored elsewhere); the world model stays float32 on CPU (docs/costs.md says why).
     cpu_bf16: bool = True
     fused_adam: bool = True  # PyTorch's fused Adam kernel where available (same update rule)
     memory_check: bool = True  # refuse a run whose update cannot fit (agents/memory.py)
 
-    # --- update cost (docs/speed.md) ------------------------------------------------------------
+    # --- update cost (docs/costs.md) ------------------------------------------------------------
     # Fraction of each sequence's frames whose image term (Eq. 8 and 9) is decoded; the rest
     # of the losses use every frame. 1.0 is the paper's loss; below 1 an unbiased estimate.
     decode_fraction: float = 1.0
@@ -220,7 +219,7 @@ SMALL_PRESET: dict[str, Any] = {
     "reward_layers": 2, "reward_units": 200,
     "cnn_depth": 16, "adapter_dim": 200, "adapter_group_dim": 32, "adapter_heads": 4,
     "context_heads": 2, "batch_size": 16, "seq_len": 32,
-    # CPU budget: decode a quarter of each sequence's frames for the image terms (docs/speed.md)
+    # CPU budget: decode a quarter of each sequence's frames for the image terms (docs/costs.md)
     "decode_fraction": 0.25,
 }
 

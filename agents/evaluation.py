@@ -1,6 +1,6 @@
 """Evaluation episodes and their score, a random policy, and evaluation videos.
 
-Score (paper/notes.md): Meta-World = success rate, an episode succeeds if ANY of its steps has
+Score (docs/paper.md): Meta-World = success rate, an episode succeeds if ANY of its steps has
 ``info["success"] == 1`` (success does not end the episode); DMCR = mean episode return. For an
 environment that is neither, the score is the success rate when its infos carry ``"success"``,
 else the mean return.

@@ -1,6 +1,6 @@
 """The video-based intrinsic bonus of APV/IPV, which DRP adds to the reward target.
 
-Following APV (Seo et al., 2022) as used by IPV and DRP (paper/notes.md):
+Following APV (Seo et al., 2022) as used by IPV and DRP (docs/paper.md):
 
 1. average the pre-trained model's features over ``avg_window`` (5) consecutive steps;
 2. project the average to ``proj_dim`` (128) dimensions with a fixed random Gaussian matrix;

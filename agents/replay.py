@@ -11,7 +11,7 @@ reset), the reward received on arriving at ``o_t`` (0 at a reset), ``is_first``,
 ``is_terminal`` and ``episode_step`` (the step's index in its episode, 0 at a reset; counted by
 the buffer from ``is_first``).
 
-Memory (K=16, P=16, 64 x 64, 4-dim actions: 20,650 bytes a step, ``bytes_per_transition``):
+Memory per step (``bytes_per_transition``; docs/costs.md has it at the defaults):
 
 ==================  =============================  =========================================
 field               stored as                      sampled as
@@ -34,9 +34,8 @@ error of any value is at most ``max|u_k| / 254``. Storage is allocated lazily in
 ``page_size`` steps, so a capacity of 1e6 costs memory only as it fills.
 
 ``save`` writes one ``.npz`` file and ``load`` restores the contents, the write positions and the
-sampling generator. Uncompressed by default, for speed. Measured on DRP/Reach-v0 steps (2 loaded
-CPU cores): 20.7 KB a step at 0.19 ms a step uncompressed; ``compress=True`` (zlib): 6.8 KB a step
-at 0.8 ms a step, so a full 1e6 buffer is ~21 GB / ~3 min or ~7 GB / ~13 min.
+sampling generator. Uncompressed by default, for speed; ``compress=True`` (zlib) writes about a
+third of the bytes at about four times the time (docs/costs.md).
 """
 
 from __future__ import annotations

@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     preset = "small" if args.quick else "paper"
     pre_steps, updates = (2, 2) if args.quick else (50, 30)
     start = time.time()
-    threads = 1 if device == "cpu" else None  # CPU: one thread a process (see docs/speed.md)
+    threads = 1 if device == "cpu" else None  # CPU: one thread a process (README, Development)
     rows = [run_tests()]
     print(f"{rows[0]['case']}: {rows[0]['status']} ({rows[0]['detail']})", flush=True)
     pretrain = HERE / "pretrain_throughput.py"

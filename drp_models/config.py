@@ -1,7 +1,7 @@
 """Model configuration: dataclasses for the DAE, the RSSM, the image encoder/decoder, and presets.
 
 Every model hyperparameter of Table 5 (supplementary) and of the IPV setup DRP follows
-(paper/notes.md) is a named field whose default is the paper's value. Two presets:
+(docs/paper.md) is a named field whose default is the paper's value. Two presets:
 
 - ``"paper"``: the defaults (K=16, P=16, L=6, rho=0.5; RSSM deter/hidden 1024, 32 x 32 discrete
   latents; Dreamer conv widths 48-96-192-384).
@@ -11,8 +11,8 @@ Every model hyperparameter of Table 5 (supplementary) and of the IPV setup DRP f
   image size stay at the paper values so that the same atomic-action data feeds both presets.
 
 The pre-training optimisation settings of Table 5 (T=25, batch 16, Adam lr 3e-4, 6e5 iterations)
-live in ``drp_models.pretrain_config.PretrainConfig``, so that a weights file's config describes the
-network only.
+live in ``drp_models.pretrain_config.PretrainConfig``, so that a weights file's config describes
+the network only.
 """
 
 from __future__ import annotations
@@ -83,7 +83,7 @@ class DAEConfig:
 
 @dataclass
 class RSSMConfig:
-    """DreamerV2-style RSSM with discrete latents (IPV sizes, paper/notes.md)."""
+    """DreamerV2-style RSSM with discrete latents (IPV sizes, docs/paper.md)."""
 
     deter: int = 1024  # GRU state size
     hidden: int = 1024  # width of the MLP layers around the GRU

@@ -9,7 +9,7 @@ from agents.replay import ReplayBuffer, dequantize_flow, quantize_flow
 
 
 def obs_space(k: int = 16, p: int = 16, s: int = 64) -> spaces.Dict:
-    """The observation contract of DESIGN.md."""
+    """The observation contract of drp_envs.atomic.spec."""
     return spaces.Dict(
         {
             "pixels": spaces.Box(0, 255, (s, s, 3), np.uint8),

@@ -9,9 +9,9 @@ Rendering is done by :class:`FrameRenderer`, which keeps one ``MjvScene`` for th
 (dm_control's ``physics.render`` allocates a new scene per call). The mask comes either from a
 segmentation pass of the same scene update (any domain), or, where the only static geoms are
 planes (walker, hopper, cheetah, humanoid, ...), from the RGB pass's depth buffer compared with
-the analytic depth of the floor planes (:class:`PlaneDepthMask`): no second pass. On walker,
-hopper and cheetah (4 seeds x 250 random-action steps each) the two masks differed in 14 of
-574,526 foreground pixels, at grazing foot-floor contacts; tests/test_dmc.py checks agreement.
+the analytic depth of the floor planes (:class:`PlaneDepthMask`): no second pass. The two masks
+agree up to grazing foot-floor contacts (tests/test_dmc.py checks it; docs/costs.md has the
+count).
 """
 
 from __future__ import annotations
@@ -369,7 +369,7 @@ class DMCBackend:
         self.env._step_limit = float("inf")
         self.physics = self.env.physics
         quality = self.physics.model.vis.quality
-        quality.shadowsize = 0  # before the first render: ~5x faster (facts.md)
+        quality.shadowsize = 0  # before the first render (its cost: docs/costs.md)
         quality.offsamples = 0
         self.randomizer = VisualRandomizer(
             self.physics, vary=vary, textures_dir=textures_dir, domain=domain

@@ -7,8 +7,9 @@ The backend owns three things Meta-World leaves to its caller:
   lets Meta-World draw the task's random vector (object and goal positions) from it, with the
   task's own rejection rules: the same seed gives the same episode, different seeds differ.
 * Rendering. One fixed camera ("corner" by default, as in IPV), drawn at ``image_size`` with the
-  shadow map, multisampling and reflections off: about 10x faster than Meta-World's default
-  renderer on CPU. The corner cameras look at the table upside down; frames are returned upright.
+  shadow map, multisampling and reflections off (many times faster than Meta-World's default
+  renderer on CPU: docs/costs.md). The corner cameras look at the table upside down; frames are
+  returned upright.
 * The foreground mask: pixels of the robot and of every moving object (the bodies with a joint,
   or under one), not of the table, floor, walls or other fixed furniture. It costs no second render
   per step: RGB and depth come from one pass, and the depth is compared against a background depth
