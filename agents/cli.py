@@ -5,7 +5,7 @@ the fine-tuning ones::
 
     drp preview   ...  (drp_envs.cli)              render an environment and its atomic actions
     drp extract   ...  (drp_models.data.extract)   atomic-action cache of a video corpus
-    drp videos    ...  (drp_envs.sim_corpus)       a video corpus rendered from the simulators
+    drp videos    ...  (drp_models.data.sim_videos) a corpus rendered from the simulators
     drp pretrain  ...  (drp_models.pretrain_cli)   Algorithm 1
     drp visualize ...  (drp_models.visualize)      Figures 14-16 of a pre-trained model
     drp demo      ...  (agents.demo)               a short fine-tuning run from shipped weights
@@ -29,9 +29,8 @@ from pathlib import Path
 
 from agents import demo
 from drp_envs import cli as env_commands
-from drp_envs import sim_corpus
 from drp_models import pretrain_cli, visualize
-from drp_models.data import extract
+from drp_models.data import extract, sim_videos
 from drp_models.overrides import parse_assignments
 from drp_models.runtime.command_errors import (
     one_line_warnings,
@@ -308,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     env_commands.add_commands(sub)
     extract.add_command(sub)
-    sim_corpus.add_command(sub)
+    sim_videos.add_command(sub)
     pretrain_cli.add_command(sub)
     visualize.add_command(sub)
     demo.add_command(sub)

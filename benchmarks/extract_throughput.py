@@ -22,10 +22,10 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from drp_envs.atomic import AtomicConfig  # noqa: E402
-from drp_envs.sim_corpus import render_corpus  # noqa: E402
 from drp_models.data.corpora import discover  # noqa: E402
 from drp_models.data.extract import extract_corpus  # noqa: E402
 from drp_models.data.sampler import ClipSampler  # noqa: E402
+from drp_models.data.sim_videos import render_corpus  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,11 +7,10 @@ import numpy as np
 import pytest
 
 from drp_envs.atomic import AtomicConfig, extract_clip
-from drp_envs.video import write_video
 from drp_models.data.corpora import discover
 from drp_models.data.extract import add_command, extract_corpus, split_records, video_seed
 from drp_models.data.shards import META_FILE, shard_name
-from drp_models.data.video_io import read_video
+from drp_models.data.video_io import read_video, write_video
 from drp_models.runtime.atomic_write import temp_path
 
 CONFIG = AtomicConfig(num_points=4, patch_size=8, image_size=32)

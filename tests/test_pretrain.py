@@ -14,9 +14,9 @@ import pytest
 import torch
 
 from drp_envs.atomic import AtomicConfig
-from drp_envs.video import write_video
 from drp_models.config import DAEConfig, ImageConfig, ModelConfig, RSSMConfig, config_to_dict
 from drp_models.data.extract import extract_corpus
+from drp_models.data.video_io import write_video
 from drp_models.pretrain import pretrain
 from drp_models.pretrain_cli import add_command, config_from_args, main
 from drp_models.pretrain_config import PretrainConfig, stages_at

@@ -8,10 +8,9 @@ import pytest
 import torch
 
 from drp_envs.atomic import AtomicConfig
-from drp_envs.video import write_video
 from drp_models.data.extract import extract_corpus
 from drp_models.data.sampler import ClipSampler
-from drp_models.data.video_io import read_video
+from drp_models.data.video_io import read_video, write_video
 
 CONFIG = AtomicConfig(num_points=4, patch_size=8, image_size=32)
 LENGTHS = {"long": 40, "mid": 30, "exact": 12, "short": 8}

@@ -12,11 +12,10 @@ from drp_envs.sim_corpus import (
     HeldRandom,
     OrnsteinUhlenbeck,
     Source,
-    add_command,
-    render_corpus,
     source_by_name,
 )
 from drp_models.data.corpora import discover
+from drp_models.data.sim_videos import add_command, render_corpus
 from drp_models.data.video_io import read_video
 
 TINY = (source_by_name("dmc-finger-spin"), source_by_name("mw-window-open"))

@@ -6,9 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from drp_envs.video import write_video
 from drp_models.data.corpora import VideoRecord, detect_layout, discover, load_frames
-from drp_models.data.video_io import VideoReadError, read_frames_dir, read_video
+from drp_models.data.video_io import VideoReadError, read_frames_dir, read_video, write_video
 
 
 def moving_square(num_frames: int, height: int = 64, width: int = 64, seed: int = 0) -> np.ndarray:

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from drp_envs.video import write_video
 from drp_models.config import get_preset
 from drp_models.data.extract import extract_corpus
+from drp_models.data.video_io import write_video
 from drp_models.model import DRPModel
 from drp_models.pretrained import save_pretrained
 from drp_models.visualize import add_command, visualize
