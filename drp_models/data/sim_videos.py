@@ -4,14 +4,15 @@ The videos come from :mod:`drp_envs.sim_corpus` (simulated bodies that are not t
 targets); each is written as ``<source>-<n>.mp4``; ``labels.json`` maps every video id to its
 source (the clip label, e.g. for t-SNE colouring), and ``corpus.json`` records the settings. The
 folder is a corpus of the ``"files"`` layout (:mod:`drp_models.data.corpora`) that ``drp
-extract`` reads as is.
+extract`` reads as is. Every file is written atomically (``drp_models.runtime.atomic_write``): a
+full disk or a folder that cannot be written is one ``FileWriteError`` line, and the temporaries
+of a killed run are removed at the next start.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from collections.abc import Sequence
@@ -31,6 +32,12 @@ from drp_envs.sim_corpus import (
     source_by_name,
 )
 from drp_models.data.video_io import write_video
+from drp_models.runtime.atomic_write import (
+    FileWriteError,
+    ensure_folder,
+    remove_stale_temps,
+    write_text,
+)
 
 
 def _render_source(
@@ -39,10 +46,8 @@ def _render_source(
     """Render and write ``count`` videos of ``source``: [(video id, file name, frames)]."""
     written = []
     for video_id, video, fps in render_videos(source, count, frames, seed, image_size):
-        final = Path(out_dir) / f"{video_id}.mp4"
-        tmp = final.with_name(f".{video_id}.tmp.mp4")  # hidden: corpus discovery skips it
-        write_video(tmp, video, fps=fps)
-        os.replace(tmp, final)
+        # atomic, through a hidden temporary that corpus discovery skips
+        final = write_video(Path(out_dir) / f"{video_id}.mp4", video, fps=fps)
         written.append((video_id, final.name, len(video)))
     return written
 
@@ -82,8 +87,8 @@ def render_corpus(
     ):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = ensure_folder(out_dir)
+    remove_stale_temps(out)  # videos and JSON files cut short by a killed run
     start = time.perf_counter()
     jobs = [(s, str(out), videos_per_source, frames, seed, image_size) for s in sources]
     bar = tqdm(total=len(sources), desc="render sources", unit="source", disable=not progress)
@@ -108,7 +113,7 @@ def render_corpus(
         for video_id, file_name, _ in written:
             labels[video_id] = source.name
             paths.append(out / file_name)
-    labels_path.write_text(json.dumps(dict(sorted(labels.items())), indent=1) + "\n")
+    write_text(labels_path, json.dumps(dict(sorted(labels.items())), indent=1) + "\n")
     total_frames = sum(n for written in results for _, _, n in written)
     settings = {
         "sources": [asdict(s) for s in sources],
@@ -121,7 +126,7 @@ def render_corpus(
         "seconds": round(seconds, 2),
         "videos_per_second": round(len(paths) / seconds, 3),
     }
-    (out / "corpus.json").write_text(json.dumps(settings, indent=1) + "\n")
+    write_text(out / "corpus.json", json.dumps(settings, indent=1) + "\n")
     if progress:
         print(
             f"rendered {len(paths)} videos ({total_frames} frames) from {len(sources)} sources "
@@ -147,7 +152,7 @@ def _run(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             workers=args.workers,
         )
-    except ValueError as err:
+    except (ValueError, FileWriteError) as err:
         print(f"drp videos: error: {err}", file=sys.stderr)
         return 2
     return 0
