@@ -11,7 +11,8 @@ reset), the reward received on arriving at ``o_t`` (0 at a reset), ``is_first``,
 ``is_terminal`` and ``episode_step`` (the step's index in its episode, 0 at a reset; counted by
 the buffer from ``is_first``).
 
-Memory per step (``bytes_per_transition``; docs/costs.md has it at the defaults):
+Memory (K=16, P=16, 64 x 64, 4-dim actions: 20,650 bytes a step, ``bytes_per_transition``;
+tests/test_reliability.py holds this figure to the code):
 
 ==================  =============================  =========================================
 field               stored as                      sampled as

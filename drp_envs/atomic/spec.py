@@ -107,15 +107,15 @@ class TokenSpec:
         """An extractor configuration that makes these tokens (``overrides``: other fields)."""
         from drp_envs.atomic.config import AtomicConfig
 
-        return AtomicConfig(**{**self._make_kwargs(mode="mode"), **overrides})
+        return AtomicConfig(**{**self._make_kwargs(mode_key="mode"), **overrides})
 
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of a DRP environment (``gymnasium.make``) that emits these tokens."""
-        return self._make_kwargs(mode="atomic_mode")
+        return self._make_kwargs(mode_key="atomic_mode")
 
-    def _make_kwargs(self, mode: str) -> dict[str, Any]:
+    def _make_kwargs(self, mode_key: str) -> dict[str, Any]:
         kwargs: dict[str, Any] = {"patch_size": self.patch_size, "image_size": self.image_size,
-                                  mode: self.mode}
+                                  mode_key: self.mode}
         if self.mode == "local":  # global mode tracks no points
             kwargs["num_points"] = self.tokens_per_frame
         return kwargs
