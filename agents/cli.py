@@ -1,13 +1,16 @@
 """The project-wide ``drp`` command line.
 
-Each package registers its own subcommands; this module adds the fine-tuning ones::
+Each package's module registers its own subcommands (imported by name below); this module adds
+the fine-tuning ones::
 
-    drp preview  ...   (drp_envs.cli)          render an environment and its atomic actions
-    drp extract  ...   (drp_models.extract)    atomic-action cache of a video corpus
-    drp videos   ...   (drp_models.sim_corpus) a video corpus rendered from the simulators
-    drp pretrain ...   (drp_models.pretrain)   Algorithm 1
+    drp preview   ...  (drp_envs.cli)              render an environment and its atomic actions
+    drp extract   ...  (drp_models.data.extract)   atomic-action cache of a video corpus
+    drp videos    ...  (drp_models.data.sim_videos) a corpus rendered from the simulators
+    drp pretrain  ...  (drp_models.pretrain_cli)   Algorithm 1
+    drp visualize ...  (drp_models.visualize)      Figures 14-16 of a pre-trained model
+    drp demo      ...  (agents.demo)               a short fine-tuning run from shipped weights
     drp finetune --env DRP/Reach-v0 --pretrained PATH --variant drp --steps N --seed S \
-                 --logdir DIR [--preset small|paper] [--num-envs N] [--set key=value ...]
+                 --logdir DIR [--preset small|paper] [--num-envs N] [--set [section.]field=value]
     drp eval     --checkpoint PATH [--env ID] --episodes 10 [--video out.mp4]
     drp plot     LOGDIR... --out curves.png [--metric eval/score] [--label-by name]
 
@@ -19,27 +22,21 @@ before any training.
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from drp_models.command_errors import (
+from agents import demo
+from drp_envs import cli as env_commands
+from drp_models import pretrain_cli, visualize
+from drp_models.data import extract, sim_videos
+from drp_models.overrides import parse_assignments
+from drp_models.runtime.command_errors import (
     one_line_warnings,
     report,
     report_interrupt,
     user_error_message,
-)
-
-# (module, function) pairs that register other packages' subcommands.
-EXTERNAL_COMMANDS: tuple[tuple[str, str], ...] = (
-    ("drp_envs.cli", "add_commands"),
-    ("drp_models.extract", "add_command"),
-    ("drp_models.sim_corpus", "add_command"),
-    ("drp_models.pretrain", "add_command"),
-    ("drp_models.visualize", "add_command"),
-    ("agents.demo", "add_command"),
 )
 
 
@@ -49,17 +46,6 @@ class UsageError(ValueError):
 
 def _fail(command: str, message: str) -> int:
     return report(command, message)
-
-
-def parse_overrides(pairs: Sequence[str]) -> dict[str, str]:
-    """``["key=value", ...]`` -> ``{"key": "value"}`` (values stay strings; the config converts)."""
-    overrides: dict[str, str] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key.strip():
-            raise UsageError(f"--set expects key=value, got {pair!r}")
-        overrides[key.strip()] = value.strip()
-    return overrides
 
 
 def default_logdir(variant: str, env_id: str, seed: int) -> Path:
@@ -79,21 +65,12 @@ def _check_env_id(env_id: str) -> None:
 
 
 def _check_device(name: str | None) -> None:
-    from drp_models.device_arg import parse_device
+    from drp_models.runtime.device import parse_device
 
     try:
         parse_device(name)
     except ValueError as err:
         raise UsageError(f"--device: {err}") from err
-
-
-def _check_pretrained(path: str) -> None:
-    from drp_models.pretrained import resolve_pretrained
-
-    try:
-        resolve_pretrained(path)
-    except (FileNotFoundError, ValueError) as err:
-        raise UsageError(str(err)) from err
 
 
 def _print_result(result: dict, label: str) -> None:
@@ -119,27 +96,24 @@ def _finetune(args: argparse.Namespace) -> int:
             raise UsageError(f"--num-envs must be >= 1, got {args.num_envs}")
         if args.eval_episodes < 1:
             raise UsageError(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
-        overrides = parse_overrides(args.set or [])
+        overrides = parse_assignments(args.set or [])
         _check_env_id(args.env)
         _check_device(args.device)
         seed = 0 if args.seed is None else args.seed
         logdir = Path(args.logdir) if args.logdir else default_logdir(variant.name, args.env,
                                                                        seed)
-        from drp_models.checkpoint import list_checkpoints
-
-        resuming = bool(list_checkpoints(logdir))  # the run's own variant and weights
-        if variant.pretrained and args.pretrained is None and not resuming:
-            raise UsageError(
-                f"variant {variant.name!r} needs --pretrained PATH (a folder written by "
-                "drp pretrain); only 'scratch' runs without one"
-            )
-        if args.pretrained is not None:
-            _check_pretrained(args.pretrained)
         from agents.finetuner import Finetuner
+        from agents.run_setup import read_weights
+        from agents.variants import weights_to_load
+        from drp_models.runtime.checkpoint import list_checkpoints
 
+        if not list_checkpoints(logdir):  # a resumed run keeps its own variant and weights
+            weights_to_load(variant, args.pretrained, shipped=False)
+        # read once, before anything is made: a bad --pretrained leaves no run folder behind
+        pretrained = None if args.pretrained is None else read_weights(args.pretrained)
         finetuner = Finetuner.from_env(
             args.env,
-            pretrained=args.pretrained,
+            pretrained=pretrained,
             variant=args.variant,
             preset=args.preset,
             seed=args.seed,
@@ -200,8 +174,9 @@ def _add_finetune(sub: argparse._SubParsersAction) -> None:
                         help="default small (a resumed run keeps its own)")
     parser.add_argument("--num-envs", type=int, default=None,
                         help="parallel training envs (default 1; a resumed run keeps its own)")
-    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
-                        help="override a FinetuneConfig field (repeatable)")
+    parser.add_argument("--set", action="append", metavar="[SECTION.]FIELD=VALUE",
+                        help="override a FinetuneConfig field, e.g. prefill=1000 or "
+                        "rssm.deter=200 (repeatable)")
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--device", default=None, help="cpu, cuda, ... (default: automatic)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -215,7 +190,7 @@ def _env_for(env_id: str, finetuner: object) -> object:
     checkpoint's."""
     import gymnasium as gym
 
-    from agents.finetuner import make_env
+    from agents.driver import make_env
 
     env = make_env(env_id, finetuner.env_kwargs, finetuner.config.eval_episode_steps)
     actions, space = env.action_space, env.observation_space
@@ -330,8 +305,12 @@ def build_parser() -> argparse.ArgumentParser:
         prog="drp", description="DRP: RL pre-training from videos (Deconstruct-Recompose)."
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for module_name, function in EXTERNAL_COMMANDS:
-        getattr(importlib.import_module(module_name), function)(sub)
+    env_commands.add_commands(sub)
+    extract.add_command(sub)
+    sim_videos.add_command(sub)
+    pretrain_cli.add_command(sub)
+    visualize.add_command(sub)
+    demo.add_command(sub)
     _add_finetune(sub)
     _add_eval(sub)
     _add_plot(sub)
@@ -343,7 +322,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     Errors the user can act on, wherever a command meets them (a run folder in use, an
     unreadable file, a full disk, a read-only folder), are one line and exit code 2
-    (`drp_models.command_errors`)."""
+    (`drp_models.runtime.command_errors`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "func", None) is None:

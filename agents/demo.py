@@ -18,7 +18,7 @@ import numpy as np
 from agents.evaluation import random_policy, run_episodes
 from agents.finetuner import Finetuner
 from agents.plotting import run_curve
-from drp_models.atomic_write import atomic_write, write_text
+from drp_models.runtime.atomic_write import atomic_write, write_text
 
 DEMO_ENV = "DRP/WalkerRun-v0"
 DEMO_PRETRAINED = "drp-small-sim"
@@ -168,7 +168,7 @@ def _check_arguments(args: argparse.Namespace) -> str | None:
 def _run(args: argparse.Namespace) -> int:
     problem = _check_arguments(args)
     if problem is not None:
-        from drp_models.command_errors import report
+        from drp_models.runtime.command_errors import report
 
         return report("demo", problem)
     r = run_demo(args.out, steps=args.steps, episodes=args.episodes, seed=args.seed)

@@ -1,6 +1,6 @@
 """Evaluation episodes and their score, a random policy, and evaluation videos.
 
-Score (paper/notes.md): Meta-World = success rate, an episode succeeds if ANY of its steps has
+Score (docs/paper.md): Meta-World = success rate, an episode succeeds if ANY of its steps has
 ``info["success"] == 1`` (success does not end the episode); DMCR = mean episode return. For an
 environment that is neither, the score is the success rate when its infos carry ``"success"``,
 else the mean return.
@@ -15,8 +15,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from drp_models.atomic_write import atomic_path
-from drp_models.video_io import open_video_writer
+from drp_models.data.video_io import open_video_writer
+from drp_models.runtime.atomic_write import atomic_path
 
 
 def random_policy(action_space: gym.spaces.Box, seed: int = 0) -> Callable[[Any], np.ndarray]:

@@ -11,7 +11,8 @@ reset), the reward received on arriving at ``o_t`` (0 at a reset), ``is_first``,
 ``is_terminal`` and ``episode_step`` (the step's index in its episode, 0 at a reset; counted by
 the buffer from ``is_first``).
 
-Memory (K=16, P=16, 64 x 64, 4-dim actions: 20,650 bytes a step, ``bytes_per_transition``):
+Memory (K=16, P=16, 64 x 64, 4-dim actions: 20,650 bytes a step, ``bytes_per_transition``;
+tests/test_reliability.py holds this figure to the code):
 
 ==================  =============================  =========================================
 field               stored as                      sampled as
@@ -20,7 +21,7 @@ field               stored as                      sampled as
 ``atomic_flow``     int8 [K, P, P, 2] + float32    float32 [B, T, K, P, P, 2]
                     scale per patch [K]
 ``atomic_coords``   float16 [K, 2]                 float32 [B, T, K, 2]
-``atomic_mask``     uint8 [K]                      float32 [B, T, K]
+``atomic_mask``     bool [K]                       bool [B, T, K]
 other Box keys      their dtype (floats: float32)  same
 ``action``          float32 [A]                    float32 [B, T, A]
 ``reward``          float32                        float32 [B, T]
@@ -34,9 +35,8 @@ error of any value is at most ``max|u_k| / 254``. Storage is allocated lazily in
 ``page_size`` steps, so a capacity of 1e6 costs memory only as it fills.
 
 ``save`` writes one ``.npz`` file and ``load`` restores the contents, the write positions and the
-sampling generator. Uncompressed by default, for speed. Measured on DRP/Reach-v0 steps (2 loaded
-CPU cores): 20.7 KB a step at 0.19 ms a step uncompressed; ``compress=True`` (zlib): 6.8 KB a step
-at 0.8 ms a step, so a full 1e6 buffer is ~21 GB / ~3 min or ~7 GB / ~13 min.
+sampling generator. Uncompressed by default, for speed; ``compress=True`` (zlib) writes about a
+third of the bytes at about four times the time (docs/costs.md).
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 
-from drp_models.atomic_write import CorruptFileError, atomic_write
+from drp_models.runtime.atomic_write import CorruptFileError, atomic_write
 
 FLOW_KEY = "atomic_flow"
 COORDS_KEY = "atomic_coords"
@@ -239,7 +239,7 @@ class ReplayBuffer:
             elif key == COORDS_KEY:
                 specs[key] = _FieldSpec(shape, np.dtype(np.float16))
             elif key == MASK_KEY:
-                specs[key] = _FieldSpec(shape, np.dtype(np.uint8))
+                specs[key] = _FieldSpec(shape, np.dtype(bool))
             elif np.issubdtype(dtype, np.floating):
                 specs[key] = _FieldSpec(shape, np.dtype(np.float32))
             else:
@@ -281,7 +281,7 @@ class ReplayBuffer:
                 self._fields[key].write(row, codes)
                 self._fields[key + "_scale"].write(row, scale)
             elif key == MASK_KEY:
-                self._fields[key].write(row, np.rint(value).astype(np.uint8))
+                self._fields[key].write(row, value > 0.5)
             else:
                 self._fields[key].write(row, value)
         self._fields["action"].write(row, action)
@@ -341,7 +341,7 @@ class ReplayBuffer:
                     data = dequantize_flow(data, scale)
                 else:
                     batch[key + "_scale"] = scale
-            elif key in (COORDS_KEY, MASK_KEY):
+            elif key == COORDS_KEY:
                 data = data.astype(np.float32)
             batch[key] = data
         for key in ("action", "reward", "is_first", "is_terminal", "episode_step"):

@@ -23,7 +23,7 @@ Choices (documented deviations / details the paper leaves open):
   (``scratch``) have no bonus.
 - Each part has its own Adam (eps 1e-5) and its own gradient-norm clip (100); one backward pass of
   L_MAE^ft + L_dyn^ft + L_action, then every optimizer steps (their parameters are disjoint).
-- AMP: bf16 autocast on CUDA, nothing on CPU (drp_models.device.autocast).
+- AMP: bf16 autocast on CUDA, nothing on CPU (drp_models.runtime.device.autocast).
 """
 
 from __future__ import annotations
@@ -37,14 +37,15 @@ from torch import Tensor, nn
 from agents.adapter import Adapter, MLPProjection
 from agents.aggregation import BlockWindows, episode_blocks, sequence_blocks, steps_since_first
 from agents.config import FinetuneConfig
-from agents.variants import ATOMIC_KEYS, Variant
-from drp_models.config import ImageConfig, RSSMConfig
+from agents.variants import Variant
+from drp_envs.atomic import ATOMIC_KEYS
+from drp_models.config import ImageConfig
 from drp_models.context import ContextDecoder, ContextEncoder
-from drp_models.device import autocast, no_autocast
 from drp_models.latent_dynamics import sample_frames, select_frames
 from drp_models.networks import MLP, ConvEncoder, image_nll
 from drp_models.optim import adam
 from drp_models.rssm import RSSM, RSSMState
+from drp_models.runtime.device import autocast, no_autocast
 
 
 @dataclass
@@ -133,17 +134,15 @@ class WorldModel(nn.Module):
             self.encoder = ConvEncoder(self.image_cfg)
             embed_dim = self.encoder.embed_dim
 
-        rssm_cfg = RSSMConfig(deter=config.deter, hidden=config.hidden, stoch=config.stoch,
-                              classes=config.classes, kl_balance=config.kl_balance,
-                              free_nats=config.free_nats)
-        self.rssm = RSSM(rssm_cfg, embed_dim, action_dim)
+        self.rssm = RSSM(config.rssm, embed_dim, action_dim)
         if variant.decoder == "pretrained":  # APV / IPV: the pre-trained decoder (and context)
             dynamics = self.pretrained.dynamics
             if dynamics.rssm.feature_dim != self.rssm.feature_dim:
                 raise ValueError(
                     f"variant {variant.name!r} decodes the ASDM's feature with the pre-trained "
                     f"decoder, which reads {dynamics.rssm.feature_dim} values; the ASDM's is "
-                    f"{self.rssm.feature_dim} (set deter/stoch/classes to the model's)")
+                    f"{self.rssm.feature_dim} (set rssm.deter, rssm.stoch and rssm.classes to "
+                    "the model's)")
             self.decoder: nn.Module = dynamics.decoder
             self.context_encoder: nn.Module | None = dynamics.context_encoder
         else:
@@ -254,10 +253,15 @@ class WorldModel(nn.Module):
         return x
 
     def to_torch(self, batch: dict[str, Any]) -> dict[str, Tensor]:
-        """A replay batch (numpy) as tensors on the model's device."""
+        """A replay batch or a step's observations (numpy) as tensors on the model's device.
+
+        Here the mask becomes bool (the replay samples it so already; the environments emit
+        0/1 floats): what the DAE reads."""
         out = {}
         for key, value in batch.items():
             t = torch.as_tensor(value)
+            if key == "atomic_mask" and t.dtype != torch.bool:
+                t = t > 0.5
             out[key] = t.to(self.device, non_blocking=True)
         return out
 
@@ -358,7 +362,7 @@ class WorldModel(nn.Module):
             metrics["wm/intrinsic_bonus"] = float(bonus.mean())
         reward_pred = self.reward(feat).squeeze(-1).float()
         loss_reward = (0.5 * (reward_pred - target) ** 2).mean()  # unit-variance Gaussian
-        loss_kl, kl = self.rssm.kl_loss(post, prior, cfg.kl_balance, cfg.free_nats)
+        loss_kl, kl = self.rssm.kl_loss(post, prior)  # balance and free nats of config.rssm
         # every term is a per-step mean over [B, T] (Eq. 9's sum over t divided by T)
         loss = loss_image + cfg.beta_r * loss_reward + cfg.beta_s * loss_kl
         metrics.update({"wm/loss_image": float(loss_image.detach()),
@@ -392,7 +396,7 @@ class WorldModel(nn.Module):
                     is_first: Tensor) -> FilterState:
         """z_t ~ q(z_t | z_{t-1}, a^agg_{t-1}, o_t), s_t ~ q(s_t | s_{t-1}, a_{t-1}, z_t)
         (Algorithm 2 line 7) for a batch of environments: ``obs`` values [N, ...]."""
-        obs = {k: torch.as_tensor(v).to(self.device) for k, v in obs.items()}
+        obs = self.to_torch(obs)
         pixels = obs["pixels"]
         is_first = is_first.to(self.device).bool()
         z_feat = None

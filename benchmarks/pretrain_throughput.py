@@ -45,7 +45,7 @@ def synthetic_batch(cfg, batch_size: int, seq_len: int, device):
 
     g = torch.Generator().manual_seed(0)
     k, p, s = cfg.dae.num_points, cfg.dae.patch_size, cfg.image.image_size
-    mask = torch.ones(batch_size, seq_len, k)
+    mask = torch.ones(batch_size, seq_len, k, dtype=torch.bool)
     mask[:, 0] = 0.0
     is_first = torch.zeros(batch_size, seq_len, dtype=torch.bool)
     is_first[:, 0] = True
@@ -68,9 +68,15 @@ def worker(args: argparse.Namespace) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     from drp_models.config import get_preset
-    from drp_models.device import autocast, default_device
     from drp_models.model import DRPModel
-    from drp_models.pretrain import PretrainConfig
+
+    try:  # the modules of this tree (they moved in the drp_models split)
+        from drp_models.pretrain_config import PretrainConfig
+        from drp_models.runtime.device import autocast, default_device
+    except ImportError:
+        from drp_models.device import autocast, default_device
+
+        from drp_models.pretrain import PretrainConfig
 
     overrides = {}
     for pair in args.set or []:

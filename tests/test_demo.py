@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from agents.demo import DEMO_ENV, add_command, curve_points, learning_curve_figure, run_demo
-from drp_models.runs import METRICS_FILE
+from drp_models.runtime.run_folder import METRICS_FILE
 
 matplotlib.use("Agg")
 

@@ -14,9 +14,9 @@ from drp_models.config import (
     config_to_dict,
     get_preset,
 )
-from drp_models.device import autocast, default_device
 from drp_models.latent_dynamics import LatentDynamicsModel
 from drp_models.model import DRPModel
+from drp_models.runtime.device import autocast, default_device
 
 
 def synthetic_clips(b: int = 2, t: int = 4, k: int = 16, p: int = 16, seed: int = 0) -> dict:
@@ -25,7 +25,7 @@ def synthetic_clips(b: int = 2, t: int = 4, k: int = 16, p: int = 16, seed: int 
     vel = torch.randn(b, 2, generator=g) * 2.0
     flow = vel[:, None, None, None, None, :].expand(b, t, k, p, p, 2)
     flow = flow + 0.05 * torch.randn(b, t, k, p, p, 2, generator=g)
-    mask = (torch.rand(b, t, k, generator=g) > 0.25).float()
+    mask = torch.rand(b, t, k, generator=g) > 0.25
     mask[:, 0] = 0.0
     pixels = torch.zeros(b, t, 64, 64, 3, dtype=torch.uint8)
     start = torch.randint(10, 40, (b, 2), generator=g)
@@ -73,7 +73,7 @@ def test_config_errors():
 def test_autocast_choice_per_device():
     """bf16 autocast: on CUDA by default; on CPU only when asked and the CPU has native bf16;
     no_autocast turns it off inside an autocast region."""
-    from drp_models.device import cpu_bf16_supported, no_autocast
+    from drp_models.runtime.device import cpu_bf16_supported, no_autocast
 
     assert default_device().type == ("cuda" if torch.cuda.is_available() else "cpu")
     with autocast("cpu"):

@@ -9,7 +9,7 @@ from agents.replay import ReplayBuffer, dequantize_flow, quantize_flow
 
 
 def obs_space(k: int = 16, p: int = 16, s: int = 64) -> spaces.Dict:
-    """The observation contract of DESIGN.md."""
+    """The observation contract of drp_envs.atomic.spec."""
     return spaces.Dict(
         {
             "pixels": spaces.Box(0, 255, (s, s, 3), np.uint8),
@@ -56,7 +56,7 @@ def test_sample_shapes_and_dtypes():
         "pixels": (np.uint8, (5, 10, 16, 16, 3)),
         "atomic_flow": (np.float32, (5, 10, 4, 8, 8, 2)),
         "atomic_coords": (np.float32, (5, 10, 4, 2)),
-        "atomic_mask": (np.float32, (5, 10, 4)),
+        "atomic_mask": (np.bool_, (5, 10, 4)),
         "action": (np.float32, (5, 10, 3)),
         "reward": (np.float32, (5, 10)),
         "is_first": (np.bool_, (5, 10)),

@@ -6,18 +6,17 @@ import json
 import numpy as np
 import pytest
 
-from drp_models.corpora import discover
-from drp_models.sim_corpus import (
+from drp_envs.sim_corpus import (
     DEFAULT_SOURCES,
     EVALUATION_TARGETS,
     HeldRandom,
     OrnsteinUhlenbeck,
     Source,
-    add_command,
-    render_corpus,
     source_by_name,
 )
-from drp_models.video_io import read_video
+from drp_models.data.corpora import discover
+from drp_models.data.sim_videos import add_command, render_corpus
+from drp_models.data.video_io import read_video
 
 TINY = (source_by_name("dmc-finger-spin"), source_by_name("mw-window-open"))
 

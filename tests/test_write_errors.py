@@ -2,8 +2,8 @@
 atomic-write helper: a full disk or a read-only folder is a one-line `FileWriteError` naming the
 file (or folder), no temporary file is left, and the file written before stays as it was.
 
-Faults are injected through the helper's seam, ``drp_models.atomic_write._open_temp``, which every
-writer opens its temporary file with (cv2 video writers included)."""
+Faults are injected through the helper's seam, ``drp_models.runtime.atomic_write._open_temp``,
+which every writer opens its temporary file with (cv2 video writers included)."""
 
 import errno
 import fcntl
@@ -12,9 +12,9 @@ import os
 import numpy as np
 import pytest
 
-import drp_models.atomic_write as aw
-from drp_models.atomic_write import FileWriteError
-from drp_models.runs import RunLogger
+import drp_models.runtime.atomic_write as aw
+from drp_models.runtime.atomic_write import FileWriteError
+from drp_models.runtime.run_folder import RunLogger
 
 FAULTS = {"full": errno.ENOSPC, "read-only": errno.EROFS}
 
@@ -51,7 +51,7 @@ def _frames(seed: int, t: int = 6) -> np.ndarray:
 
 @pytest.mark.parametrize("fault", FAULTS)
 def test_video_io_write_video(tmp_path, monkeypatch, fault):
-    from drp_models.video_io import read_video, write_video
+    from drp_models.data.video_io import read_video, write_video
 
     target = write_video(tmp_path / "clip.avi", _frames(0))
     before = target.read_bytes()
@@ -81,7 +81,8 @@ TINY_SOURCE = "dmc-reacher-easy"
 
 @pytest.mark.parametrize("fault", FAULTS)
 def test_sim_corpus_videos(tmp_path, monkeypatch, fault):
-    from drp_models.sim_corpus import render_corpus, source_by_name
+    from drp_envs.sim_corpus import source_by_name
+    from drp_models.data.sim_videos import render_corpus
 
     _inject(monkeypatch, FAULTS[fault])
     with pytest.raises(FileWriteError) as info:
@@ -108,7 +109,8 @@ def test_stale_corpus_temps_are_removed_at_the_next_start(tmp_path):
     import subprocess
     import sys
 
-    from drp_models.sim_corpus import render_corpus, source_by_name
+    from drp_envs.sim_corpus import source_by_name
+    from drp_models.data.sim_videos import render_corpus
 
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
@@ -130,7 +132,7 @@ def _run_folder(tmp_path):
 
 @pytest.mark.parametrize("fault", FAULTS)
 def test_pretrain_plot_losses(tmp_path, monkeypatch, fault):
-    from drp_models.pretrain import plot_losses
+    from drp_models.pretrain_report import plot_losses
 
     run = _run_folder(tmp_path)
     target = plot_losses(run)

@@ -9,9 +9,9 @@ Rendering is done by :class:`FrameRenderer`, which keeps one ``MjvScene`` for th
 (dm_control's ``physics.render`` allocates a new scene per call). The mask comes either from a
 segmentation pass of the same scene update (any domain), or, where the only static geoms are
 planes (walker, hopper, cheetah, humanoid, ...), from the RGB pass's depth buffer compared with
-the analytic depth of the floor planes (:class:`PlaneDepthMask`): no second pass. On walker,
-hopper and cheetah (4 seeds x 250 random-action steps each) the two masks differed in 14 of
-574,526 foreground pixels, at grazing foot-floor contacts; tests/test_dmc.py checks agreement.
+the analytic depth of the floor planes (:class:`PlaneDepthMask`): no second pass. The two masks
+agree up to grazing foot-floor contacts (tests/test_dmc.py checks it; docs/costs.md has the
+count).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from gymnasium import spaces
 
 from drp_envs.dmc.randomizer import VisualRandomizer
 from drp_envs.ground_truth import BodyPoses, CameraView, SceneGeometry
+from drp_envs.image_size import check_image_size
 from drp_envs.processes import claim_gl
 
 SIM_STEPS_PER_EPISODE = 1000  # DMCR episodes: 1000 simulator steps (Sec. 10.2.1)
@@ -360,8 +361,7 @@ class DMCBackend:
             raise ValueError(f"action_repeat must be >= 1, got {action_repeat}")
         if sim_steps < action_repeat:
             raise ValueError(f"sim_steps must be >= action_repeat, got {sim_steps}")
-        if image_size < 1:
-            raise ValueError(f"image_size must be positive, got {image_size}")
+        check_image_size(image_size)
         self.domain, self.task = domain, task
         self.action_repeat = int(action_repeat)
         self.image_size = int(image_size)
@@ -371,7 +371,7 @@ class DMCBackend:
         self.env._step_limit = float("inf")
         self.physics = self.env.physics
         quality = self.physics.model.vis.quality
-        quality.shadowsize = 0  # before the first render: ~5x faster (facts.md)
+        quality.shadowsize = 0  # before the first render (its cost: docs/costs.md)
         quality.offsamples = 0
         self.randomizer = VisualRandomizer(
             self.physics, vary=vary, textures_dir=textures_dir, domain=domain

@@ -7,8 +7,9 @@ The backend owns three things Meta-World leaves to its caller:
   lets Meta-World draw the task's random vector (object and goal positions) from it, with the
   task's own rejection rules: the same seed gives the same episode, different seeds differ.
 * Rendering. One fixed camera ("corner" by default, as in IPV), drawn at ``image_size`` with the
-  shadow map, multisampling and reflections off: about 10x faster than Meta-World's default
-  renderer on CPU. The corner cameras look at the table upside down; frames are returned upright.
+  shadow map, multisampling and reflections off (many times faster than Meta-World's default
+  renderer on CPU: docs/costs.md). The corner cameras look at the table upside down; frames are
+  returned upright.
 * The foreground mask: pixels of the robot and of every moving object (the bodies with a joint,
   or under one), not of the table, floor, walls or other fixed furniture. It costs no second render
   per step: RGB and depth come from one pass, and the depth is compared against a background depth
@@ -29,6 +30,7 @@ from metaworld.env_dict import ALL_V3_ENVIRONMENTS, ML1_ARGS_KWARGS
 from metaworld.types import Task
 
 from drp_envs.ground_truth import BodyPoses, CameraView, SceneGeometry
+from drp_envs.image_size import check_image_size
 from drp_envs.processes import claim_gl
 
 EPISODE_STEPS = 500  # Meta-World's max_path_length; supplementary 10.2.2
@@ -221,8 +223,7 @@ class MetaWorldBackend:
             raise ValueError(
                 f"unknown Meta-World task {task!r}; expected one of {metaworld_task_names()}"
             )
-        if not isinstance(image_size, int | np.integer) or image_size < 8:
-            raise ValueError(f"image_size must be an integer >= 8, got {image_size!r}")
+        check_image_size(image_size)
         self.task = task
         self.image_size = int(image_size)
         self.camera = camera

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from drp_envs.atomic import AtomicConfig
-from drp_models.dataset import ClipSampler
-from drp_models.extract import extract_corpus
-from drp_models.video_io import read_video, write_video
+from drp_models.data.extract import extract_corpus
+from drp_models.data.sampler import ClipSampler
+from drp_models.data.video_io import read_video, write_video
 
 CONFIG = AtomicConfig(num_points=4, patch_size=8, image_size=32)
 LENGTHS = {"long": 40, "mid": 30, "exact": 12, "short": 8}
@@ -56,7 +56,7 @@ def test_batch_shapes_and_dtypes(cache):
         "pixels": ((b, t, s, s, 3), torch.uint8),
         "atomic_flow": ((b, t, k, p, p, 2), torch.float32),
         "atomic_coords": ((b, t, k, 2), torch.float32),
-        "atomic_mask": ((b, t, k), torch.float32),
+        "atomic_mask": ((b, t, k), torch.bool),
         "is_first": ((b, t), torch.bool),
     }
     for key, (shape, dtype) in expected.items():

@@ -10,10 +10,10 @@ opencv-python-headless 5.1 on Linux these are measured to work: ``mp4v`` for ``.
 ``.webm``, ``MJPG`` for ``.avi`` and lossless ``FFV1`` for ``.mkv`` (H.264 ``avc1`` does not: the
 wheel only carries a hardware encoder).
 
-Every video is written atomically (``drp_models.atomic_write.atomic_path``): readers see the old
-file or the whole new one, a failed write leaves no temporary behind, and a full disk or a folder
-that cannot be written is a one-line ``FileWriteError``. :func:`open_video_writer` is the one place
-a ``cv2.VideoWriter`` is opened on such a temporary.
+Every video is written atomically (``drp_models.runtime.atomic_write.atomic_path``): readers see
+the old file or the whole new one, a failed write leaves no temporary behind, and a full disk or
+a folder that cannot be written is a one-line ``FileWriteError``. :func:`open_video_writer` is
+the one place a ``cv2.VideoWriter`` is opened on such a temporary.
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drp_models import atomic_write
+from drp_envs.image_size import check_image_size
+from drp_models.runtime import atomic_write
 
 VIDEO_EXTENSIONS = (".mp4", ".webm", ".avi", ".mkv", ".mov")
 FRAME_EXTENSIONS = (".jpg", ".jpeg", ".png")
@@ -42,11 +43,6 @@ def squash(frame: np.ndarray, image_size: int) -> np.ndarray:
     return cv2.resize(frame, (image_size, image_size), interpolation=cv2.INTER_AREA)
 
 
-def _check_image_size(image_size: int) -> None:
-    if not isinstance(image_size, int | np.integer) or image_size < 1:
-        raise ValueError(f"image_size must be a positive int, got {image_size!r}")
-
-
 def read_video(path: str | Path, image_size: int = 64, max_frames: int | None = None) -> np.ndarray:
     """Decode a video file into RGB frames squashed to ``image_size``.
 
@@ -61,7 +57,7 @@ def read_video(path: str | Path, image_size: int = 64, max_frames: int | None = 
     Raises:
         VideoReadError: the file is missing, cannot be opened or decodes to no frames.
     """
-    _check_image_size(image_size)
+    check_image_size(image_size)
     path = Path(path)
     if not path.is_file():
         raise VideoReadError(f"video file not found: {path}")
@@ -182,7 +178,7 @@ def read_frames_dir(
     Raises:
         VideoReadError: the folder is missing, holds no images, or an image cannot be decoded.
     """
-    _check_image_size(image_size)
+    check_image_size(image_size)
     directory = Path(directory)
     if not directory.is_dir():
         raise VideoReadError(f"frame folder not found: {directory}")
