@@ -80,10 +80,11 @@ class FinetuneConfig:
     dae_lr: float = 1e-4  # Eq. 7: L_MAE^ft on the DAE
     dynamics_lr: float = 3e-5  # Eq. 8: L_dyn^ft on the latent dynamics model (+ its enc/dec)
     # a re-initialised latent dynamics model (variant no-dyn) learns at model_lr instead.
-    # "detached": z_t enters the ASDM detached (the stack moves by Eq. 7, 8 only); "stack":
-    # L_action's gradient also trains the stack through z_t (as APV / IPV train their
-    # pre-trained encoder and action-free RSSM), at the stack's own rates above.
-    z_grad: str = "detached"
+    # "stack": L_action's gradient also trains the stack through z_t (as APV / IPV train their
+    # pre-trained encoder and action-free RSSM), at the stack's own rates above; "detached":
+    # z_t enters the ASDM detached (the stack moves by Eq. 7, 8 only). Chosen by measurement
+    # on the learning benchmark (docs/learning.md).
+    z_grad: str = "stack"
     agg_window: int = 25  # a^agg reads its episode's block of this many steps (pre-training T)
 
     # --- Action-Specific Dynamics Model (Eq. 9) --------------------------------------------

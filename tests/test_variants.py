@@ -87,8 +87,11 @@ def test_every_variant_trains_what_it_says(name):
     reach = _grads_of(wm, losses["action"])
     assert reach["asdm"] and reach["reward"]
     if variant.has_stack:
-        # L_action reaches the stack only where z_grad is "stack" (APV / IPV), not for DRP
-        assert reach["stack_rssm"] == (wm.z_grad == "stack") == (name in ("apv", "ipv"))
+        # L_action reaches the stack exactly where z_grad is "stack" (the default; APV / IPV
+        # keep it whatever the config says)
+        assert reach["stack_rssm"] == (wm.z_grad == "stack")
+        detached = build(name, z_grad="detached")
+        assert detached.z_grad == ("stack" if name in ("apv", "ipv") else "detached")
     if "dyn" in losses:
         reach = _grads_of(wm, losses["dyn"])
         assert reach["stack_rssm"] and reach["encoder"] and not reach["asdm"]
