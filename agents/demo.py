@@ -1,6 +1,6 @@
 """``drp demo`` (what ``make demo`` runs): a short fine-tuning run from the shipped weights.
 
-Fine-tunes the small preset on ``DRP/WalkerRun-v0`` from ``drp-small-sim`` for a budget that ends
+Fine-tunes the small preset on ``DRP/Reach-v0`` from ``drp-small-sim`` for a budget that ends
 within about 15 minutes on two CPU cores, then evaluates the agent beside a random policy on the
 same episode seeds, and writes a learning-curve PNG and an evaluation video.
 """
@@ -20,27 +20,33 @@ from agents.finetuner import Finetuner
 from agents.plotting import run_curve
 from drp_models.runtime.atomic_write import atomic_write, write_text
 
-DEMO_ENV = "DRP/WalkerRun-v0"
+DEMO_ENV = "DRP/Reach-v0"
 DEMO_PRETRAINED = "drp-small-sim"
-# Budget of the demo, sized for two CPU cores (see the README for the measured time).
-DEMO_STEPS = 2500  # env steps in all, the first 1000 of them random prefill (Table 5, DMCR)
+# Budget of the demo, sized for two CPU cores (the README gives the measured time and result):
+# the learning benchmark's budget on DRP/Reach-v0 (benchmarks/learning.py), with 10 warm-up
+# updates instead of IPV's 100.
+DEMO_STEPS = 4000  # env steps in all, the first 1000 of them random prefill
+DEMO_EPISODES = 10  # final evaluation episodes of the agent and of the random policy
 DEMO_OVERRIDES: dict[str, Any] = {
-    "warmup_updates": 10,  # IPV uses 100; the demo has a few hundred updates in all
-    "eval_every": 500,  # env steps between the learning curve's evaluation points (the
-    # points during the 1000 prefill steps show the untrained actor)
-    "eval_episodes": 1,  # per learning-curve point
-    "log_every": 100,
+    "prefill": 1000,  # Table 5 has 5000 on Meta-World, for 255k-step runs
+    "warmup_updates": 10,  # IPV uses 100; the demo has about 600 updates in all
+    "episode_steps": 150,  # Meta-World's 500-step episodes cut to 150, as in the benchmark
+    "eval_episode_steps": 150,
+    "eval_every": 1000,  # env steps between the learning curve's evaluation points (the
+    # point at the end of the prefill shows the untrained actor)
+    "eval_episodes": 3,  # per learning-curve point
+    "log_every": 250,
     "checkpoint_every": 1000,
 }
 
 
 def curve_points(logdir: str | Path, final: tuple[int, float]) -> tuple[np.ndarray, np.ndarray]:
-    """The evaluation points of the demo's learning curve: (env steps, score).
+    """The evaluation points of the demo's learning curve: (env steps, mean return).
 
-    Every ``eval/score`` of the run's metrics.jsonl at its env step, then ``final`` (env steps,
-    score of the final evaluation, which has more episodes); a logged point at the final step is
-    replaced by it."""
-    x, y = run_curve(logdir, "eval/score")
+    Every ``eval/return`` of the run's metrics.jsonl at its env step, then ``final`` (env
+    steps, mean return of the final evaluation, which has more episodes); a logged point at the
+    final step is replaced by it."""
+    x, y = run_curve(logdir, "eval/return")
     if len(x) and x[-1] == final[0]:
         x, y = x[:-1], y[:-1]
     return np.append(x, final[0]), np.append(y, final[1])
@@ -109,7 +115,7 @@ def _eval_env_kwargs(ft: Finetuner) -> dict[str, Any]:
 def run_demo(
     out_dir: str | Path = "runs/demo",
     steps: int = DEMO_STEPS,
-    episodes: int = 3,
+    episodes: int = DEMO_EPISODES,
     seed: int = 0,
     pretrained: str = DEMO_PRETRAINED,
     env_id: str = DEMO_ENV,
@@ -131,18 +137,22 @@ def run_demo(
         agent = ft.evaluate(episodes=episodes, video_path=out / "eval.mp4", seed=eval_seed)
         rand = run_episodes(env_id, random_policy(ft.action_space, seed), episodes,
                             seed=eval_seed, env_kwargs=_eval_env_kwargs(ft))
-        final = (ft.env_steps, agent["score"])
-        curve = write_learning_curve(out / "run", rand["score"], final, out / "curve.png",
+        agent_return, random_return = float(np.mean(agent["returns"])), float(
+            np.mean(rand["returns"]))
+        final = (ft.env_steps, agent_return)
+        curve = write_learning_curve(out / "run", random_return, final, out / "curve.png",
                                      env_id)
         result = {
             "env": env_id,
             "env_steps": ft.env_steps,
             "updates": ft.updates,
-            "agent_return": agent["score"],
+            "agent_return": agent_return,
             "agent_returns": agent["returns"],
+            "agent_success_rate": agent["success_rate"],
             "agent_lengths": agent["lengths"],
-            "random_return": rand["score"],
+            "random_return": random_return,
             "random_returns": rand["returns"],
+            "random_success_rate": rand["success_rate"],
             "minutes": (time.time() - start) / 60,
             "curve": str(curve),
             "video": str(out / "eval.mp4"),
@@ -175,8 +185,12 @@ def _run(args: argparse.Namespace) -> int:
     spread = np.std(r["agent_returns"]), np.std(r["random_returns"])
     print(f"\n{r['env']} after {r['env_steps']} env steps ({r['updates']} updates, "
           f"{r['minutes']:.1f} min):")
-    print(f"  DRP agent return     {r['agent_return']:8.1f} +- {spread[0]:.1f}")
-    print(f"  random policy return {r['random_return']:8.1f} +- {spread[1]:.1f}")
+    success = {k: r[f"{k}_success_rate"] for k in ("agent", "random")}
+    tail = {k: "" if v is None else f", success rate {v:.2f}" for k, v in success.items()}
+    print(f"  DRP agent return     {r['agent_return']:8.1f} +- {spread[0]:.1f}{tail['agent']}")
+    print(f"  random policy return {r['random_return']:8.1f} +- {spread[1]:.1f}"
+          f"{tail['random']}")
+    print(f"  (the same {len(r['agent_returns'])} evaluation episodes for both)")
     print(f"learning curve: {r['curve']}\nevaluation video: {r['video']}\nrun folder: {r['run']}")
     return 0
 
@@ -186,6 +200,7 @@ def add_command(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("demo", help="short fine-tuning run from the shipped weights")
     p.add_argument("--out", default="runs/demo", help="output folder")
     p.add_argument("--steps", type=int, default=DEMO_STEPS, help="env steps in all")
-    p.add_argument("--episodes", type=int, default=3, help="evaluation episodes per policy")
+    p.add_argument("--episodes", type=int, default=DEMO_EPISODES,
+                   help="evaluation episodes per policy")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_run)

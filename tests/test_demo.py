@@ -10,7 +10,7 @@ import matplotlib
 import numpy as np
 import pytest
 
-from agents.demo import DEMO_ENV, add_command, curve_points, learning_curve_figure, run_demo
+from agents.demo import add_command, curve_points, learning_curve_figure, run_demo
 from drp_models.runtime.run_folder import METRICS_FILE
 
 matplotlib.use("Agg")
@@ -18,6 +18,7 @@ matplotlib.use("Agg")
 TINY = dict(preset="tiny", seq_len=6, replay_capacity=2000, episode_steps=20,
             eval_episode_steps=10, prefill=20, eval_every=20, log_every=10, train_every=10,
             warmup_updates=1)
+ENV = "DRP/WalkerRun-v0"  # its frames differ by reset seed (the video test tells them apart)
 EVAL_SEED = 10_000  # run_demo's evaluation episodes start at 10_000 + seed
 SCALE = 4  # evaluation videos are upscaled 4 x (agents.evaluation.write_video)
 
@@ -25,14 +26,15 @@ SCALE = 4  # evaluation videos are upscaled 4 x (agents.evaluation.write_video)
 @pytest.fixture(scope="module")
 def demo(small_pretrained, tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    return out, run_demo(out, steps=40, episodes=1, pretrained=str(small_pretrained), **TINY)
+    return out, run_demo(out, steps=40, episodes=1, pretrained=str(small_pretrained),
+                         env_id=ENV, **TINY)
 
 
 def _eval_points(run):
-    """(step, eval/score) of every line of metrics.jsonl that holds one, read directly."""
+    """(step, eval/return) of every line of metrics.jsonl that holds one, read directly."""
     lines = (run / METRICS_FILE).read_text().splitlines()
     entries = [json.loads(line) for line in lines if line.strip()]
-    return [(e["step"], e["eval/score"]) for e in entries if "eval/score" in e]
+    return [(e["step"], e["eval/return"]) for e in entries if "eval/return" in e]
 
 
 def test_demo_result_matches_the_run(demo):
@@ -54,7 +56,7 @@ def test_learning_curve_holds_the_runs_evaluation_points(demo):
     expected = [p for p in logged if p[0] != final[0]] + [final]
     x, y = curve_points(out / "run", final)
     assert list(zip(x.tolist(), y.tolist(), strict=True)) == expected
-    fig = learning_curve_figure(out / "run", result["random_return"], final)
+    fig = learning_curve_figure(out / "run", result["random_return"], final, ENV)
     plotted = fig.axes[0].lines[0].get_xydata()
     np.testing.assert_array_equal(plotted, np.array(expected, float))
     assert fig.axes[0].lines[-1].get_ydata()[0] == result["random_return"]  # the random line
@@ -80,7 +82,7 @@ def test_evaluation_video_has_the_episodes_frames(demo):
     capture.release()
     assert len(frames) == steps + 1  # the reset frame, then one a step
     assert frames[0].shape == (64 * SCALE, 64 * SCALE, 3)
-    env = gym.make(DEMO_ENV, max_episode_steps=steps)
+    env = gym.make(ENV, max_episode_steps=steps)
     try:
         first = env.reset(seed=EVAL_SEED)[0]["pixels"]
         other = env.reset(seed=EVAL_SEED + 1)[0]["pixels"]
