@@ -33,7 +33,14 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from side_by_side import ROOT, alternate, checkout, peak_rss_mib, run_worker  # noqa: E402
+from side_by_side import (  # noqa: E402
+    ROOT,
+    alternate,
+    checkout,
+    peak_rss_mib,
+    run_worker,
+    use_tree,
+)
 
 STAGES = {"deconstruct": ("deconstruct",), "recompose": ("recompose",),
           "joint": ("deconstruct", "recompose")}
@@ -62,7 +69,7 @@ def synthetic_batch(cfg, batch_size: int, seq_len: int, device):
 
 def worker(args: argparse.Namespace) -> dict:
     """Time one preset / batch / stage with the code of ``args.worker_tree``."""
-    sys.path.insert(0, str(Path(args.worker_tree).resolve()))
+    use_tree(args.worker_tree)
     import torch
 
     if args.threads:

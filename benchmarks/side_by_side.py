@@ -80,6 +80,16 @@ def alternate(rounds: int, measure_old: Callable[[], dict], measure_new: Callabl
     return result
 
 
+def use_tree(tree: str | Path) -> None:
+    """Import the project from ``tree`` only: put it first on ``sys.path`` and drop the
+    editable-install finder, which would otherwise serve modules ``tree`` lacks from the
+    installed checkout (a newer tree's modules leaking into a baseline's measurement)."""
+    sys.path.insert(0, str(Path(tree).resolve()))
+    sys.meta_path[:] = [f for f in sys.meta_path
+                        if "editable" not in getattr(f, "__module__", "")
+                        and "editable" not in type(f).__name__.lower()]
+
+
 def peak_rss_mib() -> float:
     """This process's peak resident memory so far, MiB (Linux ``ru_maxrss`` is in KiB)."""
     import resource

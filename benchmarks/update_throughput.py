@@ -40,7 +40,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from side_by_side import ROOT, alternate, checkout, peak_rss_mib, run_worker  # noqa: E402
+from side_by_side import (  # noqa: E402
+    ROOT,
+    alternate,
+    checkout,
+    peak_rss_mib,
+    run_worker,
+    use_tree,
+)
 
 SETTINGS: dict[str, dict] = {
     "small": {"env": "DRP/Reach-v0", "preset": "small", "overrides": {}},
@@ -73,7 +80,7 @@ def _fill_replay(ft, steps: int, seed: int) -> None:
 
 def worker(args: argparse.Namespace) -> dict:
     """Time ``args.updates`` updates of one setting with the code of ``args.worker_tree``."""
-    sys.path.insert(0, str(Path(args.worker_tree).resolve()))
+    use_tree(args.worker_tree)
     import torch
 
     if args.threads:
