@@ -242,3 +242,20 @@ def test_env_without_atomic_observations_fails_before_training(small_pretrained)
         Finetuner.from_env("CartPole-v1", variant="scratch")
     with pytest.raises(ValueError, match="cannot make environment"):
         Finetuner.from_env("DRP/NoSuchTask-v0", variant="scratch")
+
+
+def test_shipped_bundles_fit_the_variants_that_name_them():
+    """Every shipped bundle a variant names by default passes that variant's config check
+    (action source, context decoder, DAE switches, schedule); drp and ipv ship theirs."""
+    from drp_models.pretrained import read_pretrained, shipped_names
+
+    shipped = set(shipped_names())
+    assert {"drp-small-sim", "drp-small-sim-mae", "ipv-small-sim"} <= shipped
+    checked = []
+    for name, variant in VARIANTS.items():
+        if variant.pretrained and variant.weights in shipped:
+            info = read_pretrained(variant.weights)
+            check_pretrained_config(variant, info.config, source=variant.weights,
+                                    schedule=info.schedule)
+            checked.append(name)
+    assert {"drp", "ipv", "no-dyn", "mlp-adapter"} <= set(checked)
