@@ -6,7 +6,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from drp_models.config import config_to_dict, get_preset
 from drp_models.pretrain_config import PretrainConfig
+from drp_models.pretrained import config_differences
 from drp_models.runtime.run_folder import read_metrics
 
 
@@ -45,12 +47,17 @@ def plot_losses(logdir: str | Path, out: str | Path | None = None) -> Path | Non
 
 
 def model_card(cfg: PretrainConfig, step: int, atomic: Any) -> str:
-    """The model_card.md of weights pre-trained by ``cfg`` for ``step`` steps."""
+    """The model_card.md of weights pre-trained by ``cfg`` for ``step`` steps; the model fields
+    that differ from the preset (ablations, ``--set``) are listed."""
+    changed = config_differences(config_to_dict(get_preset(cfg.preset)),
+                                 config_to_dict(cfg.model_config()))
+    changes = "; ".join(d.replace(" != ", " -> ") for d in changed) or "none"
     return (
         "# DRP pre-trained model\n\n"
         "Dual-Attention Encoder (+ MAE decoder) and latent dynamics model (RSSM, conv image\n"
         "encoder/decoder), pre-trained by Algorithm 1 of DRP (CVPR 2026).\n\n"
         f"- preset: {cfg.preset} (model config: config.json)\n"
+        f"- changed from the preset: {changes}\n"
         f"- data: {cfg.data}\n"
         f"- steps: {step} (schedule {cfg.schedule}), batch {cfg.batch_size} x T={cfg.seq_len}\n"
         f"- atomic actions: {atomic}\n\n"

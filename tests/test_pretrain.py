@@ -210,3 +210,14 @@ def test_cli_builds_the_config_and_rejects_bad_input(corpus, tmp_path, capsys):
                  tmp_path / "z")
     with pytest.raises(ValueError, match="schedule must be one of"):
         PretrainConfig(schedule="alternating")
+
+
+def test_model_card_names_what_differs_from_the_preset():
+    from drp_models.config import apply_ablation, get_preset
+    from drp_models.pretrain_report import model_card
+
+    plain = model_card(PretrainConfig(preset="small", data="d"), 10, {})
+    assert "changed from the preset: none" in plain
+    ipv = apply_ablation(apply_ablation(get_preset("small"), "action-free"), "context")
+    card = model_card(PretrainConfig(preset="small", data="d", model=ipv), 10, {})
+    assert "action_source: 'mat' -> 'none'" in card and "context: False -> True" in card
