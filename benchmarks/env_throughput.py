@@ -19,11 +19,18 @@ Also printed: the share of the full step spent inside the atomic-action extracto
 are timed) and full/bare. Targets (PASS/FAIL): DRP/WalkerRun-v0 and DRP/DrawerOpen-v0 full step
 at most 1.3x bare; token share under 15% on every env. Resets are not timed.
 
+``--num-envs N`` also times the collection of ``drp finetune --num-envs N`` (N async workers,
+spawn, Gymnasium's shared-memory observations) against one env in-process, in alternating
+rounds; target (PASS/FAIL) at N = 2: at least 1.6x one env's env steps/s. It needs N free cores
+to mean anything.
+
 Run::
 
     MUJOCO_GL=egl python benchmarks/env_throughput.py
     MUJOCO_GL=egl python benchmarks/env_throughput.py --steps 300 \
         --envs DRP/WalkerRun-v0 DRP/DrawerOpen-v0
+    MUJOCO_GL=egl python benchmarks/env_throughput.py --steps 300 --num-envs 2 \
+        --envs DRP/WalkerRun-v0 DRP/Reach-v0
 """
 
 from __future__ import annotations
@@ -49,6 +56,39 @@ from drp_envs.registration import DMCR_TASKS, METAWORLD_TASKS  # noqa: E402
 IMAGE_SIZE = 64
 RATIO_TARGETS = {"DRP/WalkerRun-v0": 1.3, "DRP/DrawerOpen-v0": 1.3}  # max full / bare
 TOKEN_SHARE_TARGET = 0.15  # max share of the full step spent extracting tokens
+VECTOR_TARGET = 1.6  # min env steps/s of N = 2 async workers over one env in-process
+
+
+def vector_rates(env_id: str, num_envs: int, steps: int, rounds: int, seed: int) -> dict:
+    """Env steps/s of ``num_envs`` async workers (``gymnasium.make_vec``, spawn, shared-memory
+    observations: what ``drp finetune --num-envs`` uses) and of one env in-process (the sync
+    vector env of ``--num-envs 1``), timed in alternating rounds of ``steps`` env steps each."""
+    venvs = {
+        "one env": gym.make_vec(env_id, num_envs=1, vectorization_mode="sync"),
+        f"{num_envs} workers": gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="async",
+                                            vector_kwargs={"context": "spawn"}),
+    }
+    seconds = dict.fromkeys(venvs, 0.0)
+    counts = dict.fromkeys(venvs, 0)
+    try:
+        for venv in venvs.values():
+            venv.reset(seed=seed)
+            venv.action_space.seed(seed)
+            for _ in range(5):  # workers started, first renders done
+                venv.step(venv.action_space.sample())
+        for _ in range(rounds):
+            for name, venv in venvs.items():
+                n = max(1, steps // venv.num_envs)
+                actions = [venv.action_space.sample() for _ in range(n)]
+                start = time.perf_counter()
+                for action in actions:
+                    venv.step(action)
+                seconds[name] += time.perf_counter() - start
+                counts[name] += n * venv.num_envs
+    finally:
+        for venv in venvs.values():
+            venv.close()
+    return {name: counts[name] / seconds[name] for name in venvs}
 
 
 @dataclass
@@ -236,10 +276,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--envs", nargs="+", default=list(drp_envs.ENV_IDS), help="env ids")
     parser.add_argument("--chunk", type=int, default=25, help="steps per interleaved chunk")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--num-envs", type=int, default=0,
+                        help="also time N async workers against one env in-process (0: skip)")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds (--num-envs)")
     args = parser.parse_args(argv)
     unknown = [e for e in args.envs if e not in drp_envs.ENV_IDS]
     if unknown or args.steps < 1 or args.chunk < 1:
         parser.error(f"--envs must be among {drp_envs.ENV_IDS}; --steps/--chunk >= 1")
+    if args.num_envs < 0 or args.num_envs == 1 or args.rounds < 1:
+        parser.error("--num-envs must be 0 (skip) or >= 2; --rounds >= 1")
 
     results = {env_id: measure(env_id, args.steps, args.chunk, args.seed) for env_id in args.envs}
 
@@ -265,8 +310,25 @@ def main(argv: list[str] | None = None) -> int:
         failed |= not ok
         print(f"{'PASS' if ok else 'FAIL'}  {env_id} token share < "
               f"{100 * TOKEN_SHARE_TARGET:.0f}%: {100 * r['token_share']:.1f}%")
+    if args.num_envs:
+        print(f"\nenv steps/s of {args.num_envs} async workers (spawn, shared-memory "
+              f"observations) against one env in-process, {args.rounds} alternating rounds of "
+              f"{args.steps} env steps; load average {os.getloadavg()[0]:.1f}")
+        for env_id in args.envs:
+            rates = vector_rates(env_id, args.num_envs, args.steps, args.rounds, args.seed)
+            one, many = rates["one env"], rates[f"{args.num_envs} workers"]
+            ratio = many / one
+            line = (f"{env_id:32s} one env {one:7.1f}   {args.num_envs} workers {many:7.1f}   "
+                    f"{ratio:.2f}x")
+            if args.num_envs == 2:
+                ok = ratio >= VECTOR_TARGET
+                failed |= not ok
+                line = f"{'PASS' if ok else 'FAIL'}  {line} (target >= {VECTOR_TARGET}x)"
+            print(line)
     command = shlex.join(
         ["--steps", str(args.steps), "--chunk", str(args.chunk), "--seed", str(args.seed),
+         *(["--num-envs", str(args.num_envs), "--rounds", str(args.rounds)]
+           if args.num_envs else []),
          "--envs", *args.envs]
     )
     print(f"\nreproduce: MUJOCO_GL={os.environ['MUJOCO_GL']} python benchmarks/env_throughput.py "
