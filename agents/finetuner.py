@@ -164,8 +164,9 @@ class Finetuner:
     def train(self, steps: int, progress: bool = True) -> dict[str, Any]:
         """Run Algorithm 2 until ``env_steps`` reaches ``steps`` (total, over resumes).
 
-        SIGINT / SIGTERM end the loop after the current step; the run saves its checkpoint and
-        `drp_models.runtime.stop_signals.RunInterrupted` is raised."""
+        SIGINT / SIGTERM end the loop after the current update (the updates still owed, e.g. the
+        rest of the warm-up, are kept in the checkpoint and made on resume); the run saves its
+        checkpoint and `drp_models.runtime.stop_signals.RunInterrupted` is raised."""
         cfg = self.config
         if self._without_replay:
             raise ValueError("this Finetuner was loaded with with_replay=False: it cannot train")
@@ -198,7 +199,10 @@ class Finetuner:
                     todo, self.warmed_up, self._credit = cfg.warmup_updates, True, 0
                 todo += self._credit // cfg.train_every
                 self._credit %= cfg.train_every
-                for _ in range(todo):  # lines 10-23
+                for done in range(todo):  # lines 10-23
+                    if stop_requested() is not None:  # a signal: the updates left stay owed
+                        self._credit += (todo - done) * cfg.train_every
+                        break
                     for k, v in self.update().items():
                         sums[k] += v
                     count += 1

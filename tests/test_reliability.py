@@ -247,6 +247,41 @@ def test_two_finetune_processes_on_one_logdir_and_sigint_saves(tmp_path):
     ft.close()
 
 
+
+def test_a_signal_during_the_warm_up_stops_after_one_update_and_resume_owes_the_rest(
+        tmp_path, monkeypatch):
+    """SIGINT in the middle of the warm-up updates stops after the update in progress (not after
+    the whole warm-up); the updates still owed are made on resume, so the resumed run ends with
+    as many updates as one never interrupted."""
+    from drp_models.runtime.stop_signals import RunInterrupted
+
+    kw = dict(FT, warmup_updates=6, seed=0)
+    real_update = Finetuner.update
+    calls = []
+
+    def update_then_signal(self):
+        calls.append(1)
+        if len(calls) == 2:
+            signal.raise_signal(signal.SIGINT)
+        return real_update(self)
+
+    ft = Finetuner.from_env(ENV, logdir=tmp_path / "cut", **kw)
+    monkeypatch.setattr(Finetuner, "update", update_then_signal)
+    with pytest.raises(RunInterrupted):
+        ft.train(30, progress=False)
+    assert ft.updates == 2 and ft.env_steps == kw["prefill"]
+    ft.close()
+    monkeypatch.setattr(Finetuner, "update", real_update)
+    resumed = Finetuner.from_env(ENV, logdir=tmp_path / "cut")
+    assert resumed.updates == 2
+    resumed.train(30, progress=False)
+    whole = Finetuner.from_env(ENV, logdir=tmp_path / "whole", **kw)
+    whole.train(30, progress=False)
+    assert resumed.updates == whole.updates == 6 + (30 - kw["prefill"]) // 5
+    resumed.close()
+    whole.close()
+
+
 # -------------------------------------------------------------------------- one-line errors
 @pytest.mark.parametrize("extra, needle", [
     (["--device", "bogus"], "unknown device 'bogus'"),
