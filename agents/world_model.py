@@ -15,8 +15,12 @@ Stack, bottom up (variant ``drp``):
 
 Choices (documented deviations / details the paper leaves open):
 
-- z_t (and the image embedding) enter the ASDM detached: L_action trains the ASDM, Adapter,
-  decoder, context encoder and reward head only; the pre-trained stack moves by Eq. 7 and 8 only.
+- ``z_grad`` (FinetuneConfig) decides what L_action trains. "stack" (the default): its gradient
+  also flows through z_t (and the image embedding) into the pre-trained latent dynamics model
+  and, through a^agg, the DAE, each stepped at its own slow rate. "detached": z_t enters the
+  ASDM detached, so L_action trains the ASDM, Adapter, decoder, context encoder and reward head
+  only and the pre-trained stack moves by Eq. 7 and 8 alone. docs/learning.md has the
+  measurement that chose the default.
 - The reward head is a unit-variance Gaussian: -ln p(r | s) = 0.5 (r - r_hat)^2 + const (IPV /
   DreamerV2). Its target is r_t + lambda * bonus_t, the APV/IPV intrinsic bonus computed on the
   pre-trained posterior features (agents/intrinsic.py); variants without a pre-trained model
