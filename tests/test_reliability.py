@@ -197,8 +197,11 @@ def test_run_config_records_the_thread_count(finished_run):
 # ------------------------------------------------------------- real processes on one folder
 def _drp(*args: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
+    # A suite started in the background (``cmd &``) runs with SIGINT ignored, which children
+    # inherit; the run under test gets the default disposition a terminal's Ctrl-C meets.
     return subprocess.Popen([sys.executable, "-m", "agents.cli", *args], cwd=REPO, env=env,
-                            text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def _read(path: Path) -> str:
@@ -250,9 +253,10 @@ def test_two_finetune_processes_on_one_logdir_and_sigint_saves(tmp_path):
 
 def test_a_signal_during_the_warm_up_stops_after_one_update_and_resume_owes_the_rest(
         tmp_path, monkeypatch):
-    """SIGINT in the middle of the warm-up updates stops after the update in progress (not after
-    the whole warm-up); the updates still owed are made on resume, so the resumed run ends with
-    as many updates as one never interrupted."""
+    """A stop signal (SIGTERM here: unlike SIGINT it is not ignored when the suite runs in the
+    background) in the middle of the warm-up updates stops after the update in progress, not
+    after the whole warm-up; the updates still owed are made on resume, so the resumed run ends
+    with as many updates as one never interrupted."""
     from drp_models.runtime.stop_signals import RunInterrupted
 
     kw = dict(FT, warmup_updates=6, seed=0)
@@ -262,7 +266,7 @@ def test_a_signal_during_the_warm_up_stops_after_one_update_and_resume_owes_the_
     def update_then_signal(self):
         calls.append(1)
         if len(calls) == 2:
-            signal.raise_signal(signal.SIGINT)
+            signal.raise_signal(signal.SIGTERM)
         return real_update(self)
 
     ft = Finetuner.from_env(ENV, logdir=tmp_path / "cut", **kw)
