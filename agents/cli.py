@@ -107,10 +107,12 @@ def _finetune(args: argparse.Namespace) -> int:
         from agents.variants import weights_to_load
         from drp_models.runtime.checkpoint import list_checkpoints
 
-        if not list_checkpoints(logdir):  # a resumed run keeps its own variant and weights
-            weights_to_load(variant, args.pretrained, shipped=False)
-        # read once, before anything is made: a bad --pretrained leaves no run folder behind
-        pretrained = None if args.pretrained is None else read_weights(args.pretrained)
+        # a new run starts from --pretrained, else the weights shipped for its variant; a
+        # resumed run keeps its own variant and weights
+        chosen = (weights_to_load(variant, args.pretrained) if not list_checkpoints(logdir)
+                  else args.pretrained)
+        # read once, before anything is made: bad weights leave no run folder behind
+        pretrained = None if chosen is None else read_weights(chosen)
         finetuner = Finetuner.from_env(
             args.env,
             pretrained=pretrained,
@@ -161,7 +163,8 @@ def _add_finetune(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--env", required=True, help="environment id, e.g. DRP/Reach-v0")
     parser.add_argument("--pretrained", default=None,
-                        help="pre-trained folder or shipped name (not needed for scratch)")
+                        help="pre-trained folder or shipped name (default: the weights shipped for "
+                             "the variant; none for scratch and no-pre)")
     parser.add_argument("--variant", default=None, help="drp (default; a resumed run keeps its "
                         "own), scratch, ipv, no-dyn, no-coord-emb, no-temp-emb, no-intra, "
                         "no-inter, global-flow, mlp-adapter")

@@ -1,6 +1,7 @@
 """The ``drp`` command line: subcommands, bad input -> exit 2, plot end to end."""
 
 import argparse
+import json
 
 import pytest
 
@@ -35,7 +36,6 @@ def test_bad_variant_exits_2_with_the_list(capsys):
     [
         (["finetune", "--env", "DRP/Nope-v0", "--steps", "10", "--variant", "scratch"],
          "unknown environment"),
-        (["finetune", "--env", "DRP/Reach-v0", "--steps", "10"], "--pretrained"),
         (["finetune", "--env", "DRP/Reach-v0", "--steps", "10", "--pretrained", "/no/such"],
          "/no/such"),
         (["finetune", "--env", "DRP/Reach-v0", "--steps", "10", "--variant", "scratch",
@@ -92,3 +92,21 @@ def test_finetune_tiny_budget_then_resume(tmp_path, capsys):
         "step-000000036.pt"
     assert main(["eval", "--checkpoint", str(logdir), "--episodes", "1"]) == 0
     assert "score" in capsys.readouterr().out
+
+
+def test_finetune_without_pretrained_uses_the_variants_shipped_weights(tmp_path, capsys):
+    """No --pretrained: a new run loads the weights shipped for its variant (ipv: ipv-small-sim,
+    recorded in the run's config); a variant whose bundle is not shipped is one line naming it
+    and the shipped names, and leaves no run folder."""
+    logdir = tmp_path / "ipv"
+    argv = ["finetune", "--env", "DRP/Reach-v0", "--variant", "ipv", "--seed", "0", "--logdir",
+            str(logdir), "--eval-episodes", "1", "--quiet", "--steps", "12", *TINY]
+    assert main(argv) == 0
+    capsys.readouterr()
+    assert json.loads((logdir / "config.json").read_text())["pretrained"] == "ipv-small-sim"
+    missing = tmp_path / "apv"
+    assert main(["finetune", "--env", "DRP/Reach-v0", "--variant", "apv", "--steps", "12",
+                 "--logdir", str(missing)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "'apv-small-sim'" in err and "ipv-small-sim" in err
+    assert not missing.exists()
