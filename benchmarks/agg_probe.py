@@ -168,11 +168,12 @@ def main(argv: list[str] | None = None) -> int:
         episodes = rollout(task, args.episodes, args.episode_steps, args.seed, source)
         held = max(1, args.episodes // 4)
         train, test = episodes[:-held], episodes[-held:]
+        flows = {id(ep): flow_features(ep) for ep in episodes}
         features = {
             "pretrained": lambda ep: agg_features(pretrained, ep),
             "random DAE": lambda ep: agg_features(random_model, ep),
-            "mean flow": flow_features,
-            "valid only": lambda ep: flow_features(ep)[:, 4:5],
+            "mean flow": lambda ep, flows=flows: flows[id(ep)],
+            "valid only": lambda ep, flows=flows: flows[id(ep)][:, 4:5],  # the valid share alone
         }
         moved = np.concatenate([np.abs(ep["tokens"]["atomic_flow"]).mean(axis=(1, 2, 3, 4))
                                 for ep in episodes])
