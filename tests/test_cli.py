@@ -1,6 +1,7 @@
 """The ``drp`` command line: subcommands, bad input -> exit 2, plot end to end."""
 
 import argparse
+import dataclasses
 import json
 
 import pytest
@@ -94,7 +95,8 @@ def test_finetune_tiny_budget_then_resume(tmp_path, capsys):
     assert "score" in capsys.readouterr().out
 
 
-def test_finetune_without_pretrained_uses_the_variants_shipped_weights(tmp_path, capsys):
+def test_finetune_without_pretrained_uses_the_variants_shipped_weights(tmp_path, capsys,
+                                                                       monkeypatch):
     """No --pretrained: a new run loads the weights shipped for its variant (ipv: ipv-small-sim,
     recorded in the run's config); a variant whose bundle is not shipped is one line naming it
     and the shipped names, and leaves no run folder."""
@@ -104,10 +106,13 @@ def test_finetune_without_pretrained_uses_the_variants_shipped_weights(tmp_path,
     assert main(argv) == 0
     capsys.readouterr()
     assert json.loads((logdir / "config.json").read_text())["pretrained"] == "ipv-small-sim"
+    # every variant's bundle is shipped, so point one at a name that is not
+    monkeypatch.setitem(VARIANTS, "no-coord-emb",
+                        dataclasses.replace(VARIANTS["no-coord-emb"], weights="not-shipped-bundle"))
     missing = tmp_path / "no-coord-emb"
     assert main(["finetune", "--env", "DRP/Reach-v0", "--variant", "no-coord-emb", "--steps",
                  "12", "--logdir", str(missing)]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "'drp-small-sim-no-coord-emb'" in err
+    assert len(err.splitlines()) == 1 and "'not-shipped-bundle'" in err
     assert "ipv-small-sim" in err
     assert not missing.exists()
