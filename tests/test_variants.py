@@ -251,7 +251,7 @@ def test_shipped_bundles_fit_the_variants_that_name_them():
 
     shipped = set(shipped_names())
     assert {"drp-small-sim", "drp-small-sim-mae", "ipv-small-sim", "apv-small-sim",
-            "drp-small-sim-no-intra", "drp-small-sim-no-inter",
+            "drp-small-sim-no-intra", "drp-small-sim-no-inter", "drp-small-sim-no-coord-emb",
             "drp-small-sim-global-flow"} <= shipped
     checked = []
     for name, variant in VARIANTS.items():
@@ -260,5 +260,5 @@ def test_shipped_bundles_fit_the_variants_that_name_them():
             check_pretrained_config(variant, info.config, source=variant.weights,
                                     schedule=info.schedule)
             checked.append(name)
-    assert {"drp", "ipv", "apv", "no-dyn", "no-intra", "no-inter", "global-flow",
-            "mlp-adapter"} <= set(checked)
+    assert {"drp", "ipv", "apv", "no-dyn", "no-coord-emb", "no-intra", "no-inter",
+            "global-flow", "mlp-adapter"} <= set(checked)
