@@ -245,14 +245,14 @@ def test_env_without_atomic_observations_fails_before_training(small_pretrained)
 
 
 def test_shipped_bundles_fit_the_variants_that_name_them():
-    """Every shipped bundle a variant names by default passes that variant's config check
-    (action source, context decoder, DAE switches, schedule)."""
+    """Every variant that starts from pre-trained weights has its bundle shipped, and the bundle
+    passes that variant's config check (action source, context decoder, DAE switches, schedule)."""
     from drp_models.pretrained import read_pretrained, shipped_names
 
     shipped = set(shipped_names())
     assert {"drp-small-sim", "drp-small-sim-mae", "ipv-small-sim", "apv-small-sim",
             "drp-small-sim-no-intra", "drp-small-sim-no-inter", "drp-small-sim-no-coord-emb",
-            "drp-small-sim-global-flow"} <= shipped
+            "drp-small-sim-no-temp-emb", "drp-small-sim-global-flow"} <= shipped
     checked = []
     for name, variant in VARIANTS.items():
         if variant.pretrained and variant.weights in shipped:
@@ -260,5 +260,4 @@ def test_shipped_bundles_fit_the_variants_that_name_them():
             check_pretrained_config(variant, info.config, source=variant.weights,
                                     schedule=info.schedule)
             checked.append(name)
-    assert {"drp", "ipv", "apv", "no-dyn", "no-coord-emb", "no-intra", "no-inter",
-            "global-flow", "mlp-adapter"} <= set(checked)
+    assert {name for name, v in VARIANTS.items() if v.pretrained} == set(checked)
