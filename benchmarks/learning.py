@@ -275,7 +275,9 @@ def plot_ablation(task: str, numbers: dict[str, dict], out: Path) -> Path:
     ax.set_xlabel("final evaluation return (bar: mean over seeds; dots: seeds)")
     ax.set_title(f"{task}: every variant at one budget", fontsize="medium")
     ax.grid(axis="x", alpha=0.3)
-    ax.legend(fontsize="small", loc="lower right")
+    # below the axes, so that it never hides a seed's dot
+    ax.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2,
+              frameon=False)
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)
