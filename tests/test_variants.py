@@ -249,15 +249,9 @@ def test_shipped_bundles_fit_the_variants_that_name_them():
     passes that variant's config check (action source, context decoder, DAE switches, schedule)."""
     from drp_models.pretrained import read_pretrained, shipped_names
 
-    shipped = set(shipped_names())
-    assert {"drp-small-sim", "drp-small-sim-mae", "ipv-small-sim", "apv-small-sim",
-            "drp-small-sim-no-intra", "drp-small-sim-no-inter", "drp-small-sim-no-coord-emb",
-            "drp-small-sim-no-temp-emb", "drp-small-sim-global-flow"} <= shipped
-    checked = []
-    for name, variant in VARIANTS.items():
-        if variant.pretrained and variant.weights in shipped:
-            info = read_pretrained(variant.weights)
-            check_pretrained_config(variant, info.config, source=variant.weights,
-                                    schedule=info.schedule)
-            checked.append(name)
-    assert {name for name, v in VARIANTS.items() if v.pretrained} == set(checked)
+    pretrained = [v for v in VARIANTS.values() if v.pretrained]
+    assert {v.weights for v in pretrained} - set(shipped_names()) == set()
+    for variant in pretrained:
+        info = read_pretrained(variant.weights)
+        check_pretrained_config(variant, info.config, source=variant.weights,
+                                schedule=info.schedule)
