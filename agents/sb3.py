@@ -114,7 +114,8 @@ class DRPFeaturesExtractor(BaseFeaturesExtractor):
         parts = [self.image_encoder(self._pixels(observations["pixels"]))]
         if self.dae is not None:
             flow, coords, mask = (observations[k].float()[:, None] for k in ATOMIC_KEYS)
-            parts.append(self.dae(flow, coords, mask > 0.5).mat[:, 0])  # a^agg of a T=1 clip
+            # a^agg of a T=1 clip
+            parts.append(self.dae(flow, coords, mask > 0.5, tokens=False).mat[:, 0])
         return torch.cat(parts, dim=-1)
 
     def forward(self, observations: dict[str, Tensor]) -> Tensor:

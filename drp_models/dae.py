@@ -41,10 +41,11 @@ from drp_models.config import DAEConfig
 
 @dataclass
 class DAEOutput:
-    """mat: a^agg [B, T, dim] (the updated [MAT]); tokens: per-keypoint features [B, T, K, dim]."""
+    """mat: a^agg [B, T, dim] (the updated [MAT]); tokens: per-keypoint features [B, T, K, dim]
+    (None when the caller asked for a^agg only)."""
 
     mat: Tensor
-    tokens: Tensor
+    tokens: Tensor | None
 
 
 class CoordinateEmbedding(nn.Module):
@@ -98,11 +99,24 @@ class DualAttentionBlock(nn.Module):
         self.norm_mlp = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
 
-    def forward(self, z: Tensor, key_ok: Tensor, time_ok: Tensor | None = None) -> Tensor:
+    def forward(self, z: Tensor, key_ok: Tensor, time_ok: Tensor | None = None,
+                mat_only: bool = False) -> Tensor:
         """z [B, T, N, d]; key_ok bool [B, T, N]: which tokens may be attended; time_ok bool
-        [B, T, T] (optional): frame t may read frame s (default: s <= t, one causal clip)."""
+        [B, T, T] (optional): frame t may read frame s (default: s <= t, one causal clip).
+
+        ``mat_only``: return only the [MAT] rows, [B, T, 1, d]. They are the same numbers as
+        the full block's: a token's update reads the other tokens only as keys of the
+        intra-frame attention, and its inter-frame attention reads only its own earlier rows,
+        so the keypoint queries, their inter-frame attention and their MLP can be skipped."""
         b, t, n, d = z.shape
-        if self.use_intra:
+        if mat_only:
+            if not self.use_intra:
+                raise ValueError("mat_only needs the intra-frame attention (use_intra)")
+            x = self.norm_intra(z).reshape(b * t, n, d)
+            ok = key_ok.reshape(b * t, 1, 1, n)
+            z = z[:, :, :1] + self.intra(x[:, :1], x, ok).reshape(b, t, 1, d)  # Eq. 17
+            key_ok, n = key_ok[:, :, :1], 1
+        elif self.use_intra:
             x = self.norm_intra(z).reshape(b * t, n, d)
             ok = key_ok.reshape(b * t, 1, 1, n)
             z = z + self.intra(x, x, ok).reshape(b, t, n, d)  # Eq. 17 (IntraAttn, Eq. 14)
@@ -162,12 +176,13 @@ class DualAttentionEncoder(nn.Module):
 
     def forward(self, flow: Tensor, coords: Tensor, mask: Tensor,
                 visible: Tensor | None = None, positions: Tensor | None = None,
-                segments: Tensor | None = None) -> DAEOutput:
+                segments: Tensor | None = None, tokens: bool = True) -> DAEOutput:
         """flow [B, T, K, P, P, 2] (pixels), coords [B, T, K, 2], mask bool [B, T, K] (True:
         valid), as :class:`drp_envs.atomic.TokenSpec` describes them (checked where the data
         enters, not here); visible: optional bool [B, T, K], False for tokens hidden by the
         MAE; positions and segments: optional long [B, T], see :func:`clip_time` (default: one
-        causal clip)."""
+        causal clip). ``tokens=False``: a^agg only (``DAEOutput.tokens`` is None), the last
+        block computed for [MAT] alone (the same a^agg, with less work)."""
         b, t, k = mask.shape
         positions, time_ok = clip_time(self.cfg, b, t, positions, segments, flow.device)
         ok = mask if visible is None else mask & visible
@@ -182,12 +197,17 @@ class DualAttentionEncoder(nn.Module):
             tok, mat = tok + temp, mat + temp
         z = torch.cat([mat, tok], 2)
         key_ok = torch.cat([torch.ones_like(ok[..., :1]), ok], 2)
-        for block in self.blocks:
-            z = block(z, key_ok, time_ok)
+        # Without intra-frame attention [MAT] pools the last block's token outputs (below).
+        mat_only = not tokens and self.cfg.use_intra
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            z = block(z, key_ok, time_ok, mat_only=mat_only and i == last)
         if not self.cfg.use_intra:  # [MAT] reads its frame by a mean of the valid tokens
             weight = ok[..., None].to(z.dtype)
             pooled = (z[:, :, 1:] * weight).sum(2) / weight.sum(2).clamp(min=1.0)
             z = torch.cat([z[:, :, :1] + pooled[:, :, None], z[:, :, 1:]], 2)
+        if not tokens:
+            return DAEOutput(mat=self.norm(z[:, :, 0]), tokens=None)
         z = self.norm(z)
-        tokens = torch.where(ok[..., None], z[:, :, 1:], 0.0)
-        return DAEOutput(mat=z[:, :, 0], tokens=tokens)
+        out = torch.where(ok[..., None], z[:, :, 1:], 0.0)
+        return DAEOutput(mat=z[:, :, 0], tokens=out)

@@ -135,4 +135,5 @@ class MotionMAE(nn.Module):
                   segments: Tensor | None = None) -> Tensor:
         """a^agg [B, T, dim]: the DAE's [MAT] with every valid token visible (no masking)."""
         flow, coords, mask = atomic_inputs(batch)
-        return self.encoder(flow, coords, mask, positions=positions, segments=segments).mat
+        return self.encoder(flow, coords, mask, positions=positions, segments=segments,
+                            tokens=False).mat

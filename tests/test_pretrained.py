@@ -88,8 +88,9 @@ def test_components_load_alone(saved):
     assert isinstance(dae, DualAttentionEncoder)
     batch = make_batch(3)
     with torch.no_grad():
-        mat = dae(batch["atomic_flow"], batch["atomic_coords"], batch["atomic_mask"]).mat
-        assert torch.equal(mat, model.aggregate(batch))
+        args = batch["atomic_flow"], batch["atomic_coords"], batch["atomic_mask"]
+        assert torch.equal(dae(*args, tokens=False).mat, model.aggregate(batch))
+        torch.testing.assert_close(dae(*args).mat, model.aggregate(batch))
     dynamics = load_pretrained(folder, component="dynamics", device="cpu")
     assert isinstance(dynamics, LatentDynamicsModel)
     for (name, a), (_, b) in zip(dynamics.state_dict().items(),
