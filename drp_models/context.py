@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from drp_models.attention import attend
 from drp_models.config import ImageConfig
 from drp_models.networks import preprocess
 
@@ -99,7 +100,7 @@ class CrossAttention(nn.Module):
         q = q.reshape(n, -1, heads, dh).transpose(1, 2)
         k = k.reshape(n, -1, heads, dh).transpose(1, 2)
         v = v.reshape(n, -1, heads, dh).transpose(1, 2)
-        out = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(n, h * w, c)
+        out = attend(q, k, v).transpose(1, 2).reshape(n, h * w, c)
         out = self.attn.out_proj(out)
         return x + out.transpose(1, 2).reshape(n, c, h, w)
 

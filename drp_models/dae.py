@@ -33,9 +33,9 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
+from drp_models.attention import attend
 from drp_models.config import DAEConfig
 
 
@@ -80,7 +80,7 @@ class Attention(nn.Module):
         h = self.heads
         q = self.q(xq).reshape(n, lq, h, d // h).transpose(1, 2)
         k, v = self.kv(xkv).reshape(n, -1, 2, h, d // h).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
+        y = attend(q, k, v, allowed)
         return self.out(y.transpose(1, 2).reshape(n, lq, d))
 
 

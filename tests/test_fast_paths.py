@@ -6,6 +6,7 @@ import math
 import pytest
 import torch
 
+from drp_models.attention import attend
 from drp_models.config import ImageConfig, RSSMConfig
 from drp_models.context import ContextDecoder, ContextEncoder, CrossAttention
 from drp_models.latent_dynamics import sample_frames, select_frames
@@ -113,3 +114,21 @@ def test_fused_adam_takes_the_plain_adam_step():
             m(x).square().mean().backward()
             opt.step()
     torch.testing.assert_close(a.weight, b.weight, atol=1e-6, rtol=0)
+
+
+def test_attention_under_cpu_bf16_autocast_matches_float32_and_returns_bf16():
+    torch.manual_seed(0)
+    q, k, v = (torch.randn(3, 2, 5, 4, requires_grad=True) for _ in range(3))
+    mask = torch.rand(3, 1, 5, 5) > 0.3
+    mask |= torch.eye(5, dtype=torch.bool)
+    reference = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    (grad_q,) = torch.autograd.grad(reference.sum(), q)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        inputs = [x.to(torch.bfloat16) for x in (q, k, v)]
+        out = attend(*inputs, mask)
+    assert out.dtype == torch.bfloat16
+    (grad_bf16,) = torch.autograd.grad(out.float().sum(), q)
+    # bf16 inputs (8 mantissa bits), float32 attention: within bf16 rounding of the reference
+    torch.testing.assert_close(out.float(), reference, atol=3e-2, rtol=3e-2)
+    torch.testing.assert_close(grad_bf16, grad_q, atol=5e-2, rtol=5e-2)
+    torch.testing.assert_close(attend(q, k, v, mask), reference)
