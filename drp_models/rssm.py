@@ -100,6 +100,12 @@ def _dense(in_dim: int, out_dim: int, norm: bool) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def _run(layers: list[nn.Module], x: Tensor) -> Tensor:
+    for layer in layers:
+        x = layer(x)
+    return x
+
+
 def categorical_kl(logits_p: Tensor, logits_q: Tensor) -> Tensor:
     """KL[p || q] of factorised categoricals [..., S, C], summed over the S variables."""
     logp = logits_p.log_softmax(-1)
@@ -236,16 +242,41 @@ class RSSM(nn.Module):
                 f"RSSM.observe expects action [{b}, {t}, {self.action_dim}], got "
                 f"{tuple(action.shape)}"
             )
+        if embed.shape[-1] != self.embed_dim:
+            raise ValueError(
+                f"RSSM expects embed [..., {self.embed_dim}], got {tuple(embed.shape)}"
+            )
         if state is None:
             state = self.initial(b)
-        posts, priors = [], []
+        # obs_step over the sequence, rearranged (the same function, tests/test_fast_paths.py):
+        # the first layers' input-side halves (a_{t-1}, o_t) for all steps at once, and the
+        # prior's head p(s_t | h_t), which the recursion does not read, after the loop.
+        deter, stoch = state.deter, state.stoch
+        dtype = deter.dtype
+        keep = (~is_first.to(torch.bool))[..., None].to(dtype)  # [B, T, 1]
+        act = self._check_action(action, (b, t), deter) * keep
+        img_in, obs_in = self.img_in[0], self.obs_out[0][0]
+        n_stoch, n_deter = self.cfg.stoch_dim, self.cfg.deter
+        act_part = F.linear(act, img_in.weight[:, n_stoch:], img_in.bias)
+        embed_part = F.linear(embed.to(dtype), obs_in.weight[:, n_deter:], obs_in.bias)
+        w_stoch, w_deter = img_in.weight[:, :n_stoch], obs_in.weight[:, :n_deter]
+        img_rest, obs_rest = list(self.img_in)[1:], list(self.obs_out[0])[1:]
+        deters, stochs, logits = [], [], []
         for i in range(t):
-            act = None if action is None else action[:, i]
-            post, prior = self.obs_step(state, act, embed[:, i], is_first[:, i])
-            posts.append(post)
-            priors.append(prior)
-            state = post
-        return RSSMState.stack(posts, 1), RSSMState.stack(priors, 1)
+            k = keep[:, i]
+            deter, stoch = deter * k, stoch * k  # back to initial() where an episode starts
+            x = _run(img_rest, F.linear(stoch, w_stoch) + act_part[:, i])
+            deter = self.gru(x, deter)
+            x = _run(obs_rest, F.linear(deter, w_deter) + embed_part[:, i])
+            post_logits = self._logits(self.obs_out[1](x))
+            stoch = self._sample(post_logits).to(dtype)
+            deters.append(deter)
+            stochs.append(stoch)
+            logits.append(post_logits)
+        deter_seq = torch.stack(deters, 1)
+        prior_logits = self._logits(self.img_out(deter_seq))
+        prior = RSSMState(deter_seq, self._sample(prior_logits).to(dtype), prior_logits)
+        return RSSMState(deter_seq, torch.stack(stochs, 1), torch.stack(logits, 1)), prior
 
     def imagine(self, state: RSSMState, actions: Tensor | None, horizon: int | None = None
                 ) -> RSSMState:

@@ -132,3 +132,29 @@ def test_attention_under_cpu_bf16_autocast_matches_float32_and_returns_bf16():
     torch.testing.assert_close(out.float(), reference, atol=3e-2, rtol=3e-2)
     torch.testing.assert_close(grad_bf16, grad_q, atol=5e-2, rtol=5e-2)
     torch.testing.assert_close(attend(q, k, v, mask), reference)
+
+
+@pytest.mark.parametrize("action_dim", [3, 0])
+def test_observe_is_obs_step_over_the_sequence(action_dim):
+    """observe's rearranged loop against obs_step, fed observe's own samples: every
+    deterministic output agrees, through episode starts inside the sequence."""
+    torch.manual_seed(0)
+    rssm = RSSM(RSSMConfig(deter=16, hidden=12, stoch=3, classes=4), 7, action_dim)
+    b, t = 3, 6
+    embed = torch.randn(b, t, 7)
+    action = torch.randn(b, t, action_dim) if action_dim else None
+    is_first = torch.zeros(b, t, dtype=torch.bool)
+    is_first[:, 0] = True
+    is_first[1, 3] = True
+    post, prior = rssm.observe(embed, action, is_first)
+    state = rssm.initial(b)
+    for i in range(t):
+        act = None if action is None else action[:, i]
+        ref_post, ref_prior = rssm.obs_step(state, act, embed[:, i], is_first[:, i])
+        torch.testing.assert_close(post.deter[:, i], ref_post.deter)
+        torch.testing.assert_close(prior.deter[:, i], ref_prior.deter)
+        torch.testing.assert_close(post.logits[:, i], ref_post.logits)
+        torch.testing.assert_close(prior.logits[:, i], ref_prior.logits)
+        state = post.index((slice(None), i))  # continue from observe's own sample
+    onehot = prior.stoch.reshape(b, t, 3, 4)
+    torch.testing.assert_close(onehot.sum(-1), torch.ones(b, t, 3))
