@@ -127,6 +127,9 @@ class FinetuneConfig:
     # bf16 autocast of imagination + actor-critic on CPUs with native bf16 (AMX / AVX512-BF16;
     # ignored elsewhere); the world model stays float32 on CPU (docs/costs.md says why).
     cpu_bf16: bool = True
+    # bf16 autocast of the world-model losses too on such CPUs (float32 weights; docs/speed.md:
+    # ~1.1-1.2x an update, not checked for learning, so off).
+    cpu_bf16_world_model: bool = False
     fused_adam: bool = True  # PyTorch's fused Adam kernel where available (same update rule)
     memory_check: bool = True  # refuse a run whose update cannot fit (agents/memory.py)
 

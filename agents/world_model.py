@@ -27,7 +27,8 @@ Choices (documented deviations / details the paper leaves open):
   (``scratch``) have no bonus.
 - Each part has its own Adam (eps 1e-5) and its own gradient-norm clip (100); one backward pass of
   L_MAE^ft + L_dyn^ft + L_action, then every optimizer steps (their parameters are disjoint).
-- AMP: bf16 autocast on CUDA, nothing on CPU (drp_models.runtime.device.autocast).
+- AMP: bf16 autocast on CUDA; on CPU only with ``cpu_bf16_world_model`` (off by default;
+  drp_models.runtime.device.autocast).
 """
 
 from __future__ import annotations
@@ -287,7 +288,7 @@ class WorldModel(nn.Module):
         losses: dict[str, Tensor] = {}
         b, t = pixels.shape[:2]
         decode = sample_frames(b, t, cfg.decode_fraction, self.generator, self.device)
-        with autocast(self.device) if cfg.amp else _null():
+        with autocast(self.device, cpu=cfg.cpu_bf16_world_model) if cfg.amp else _null():
             z_feat = image_embed = None
             if self.pretrained is not None:
                 if self.variant.uses_dae:
