@@ -30,7 +30,10 @@ foreground; ``clip+fg``: with the simulator's masks), judged by the same ground 
 With ``--flow-study`` it also measures dense flow alone against the exact flow on the robot's
 pixels: DIS (the default settings, OpenCV's stock medium and fast presets) and Farneback, on the
 64 x 64 frames and on the same states rendered at 128 and 256 (flow averaged back to 64 x 64),
-each with and without the background blanked by the foreground masks.
+each with and without the background blanked by the foreground masks. Where OpenCV's contrib
+module is installed (``opencv-contrib-python-headless`` in place of ``opencv-python-headless``;
+not a dependency of the project) it adds TV-L1, DeepFlow and PCAFlow; ``--flow-methods`` and
+``--flow-sizes`` pick a subset.
 
 With ``--corpus DIR`` it also reports, over every 25-frame window (``--window``) of every video
 of a corpus, the share of slots that keep one point through the whole window, for ``drp
@@ -87,6 +90,14 @@ VARIANTS: dict[str, dict] = {
     "simulator": {"atomic_source": "simulator"},
     "clip": {},  # drp extract's bidirectional clip tracking of the frames, motion foreground
     "clip+fg": {},  # the same with the simulator's foreground masks
+}
+# Variants whose flow is estimated on the same states rendered larger (``RenderedFlow``):
+# name -> (flow method of FLOW_METHODS or CONTRIB_FLOWS, render size). Measurement only: the
+# environments estimate flow on their 64 x 64 frames (docs/atomic.md says why).
+RENDERED_VARIANTS: dict[str, tuple[str, int]] = {
+    "dis-stock@128": ("DIS medium (stock)", 128),
+    "deepflow@64": ("DeepFlow", 64),
+    "deepflow@128": ("DeepFlow", 128),
 }
 
 
@@ -178,8 +189,13 @@ def run_env(
     env = gym.make(env_id, atomic_source=source)
     base = env.unwrapped
     seconds = 0.0
+    rendered = None
     try:
-        if overrides:
+        if variant in RENDERED_VARIANTS:
+            name, size = RENDERED_VARIANTS[variant]
+            rendered = RenderedFlow(base, flow_methods()[name](), size)
+            base.extractor = AtomicActionExtractor(base.atomic_config, flow=rendered)
+        elif overrides:
             config = dataclasses.replace(base.atomic_config, **overrides)
             base.extractor = AtomicActionExtractor(config)
         ext = base.extractor
@@ -198,6 +214,8 @@ def run_env(
         k = ext.config.num_points
         act = _policy(env, seed, noise)
         obs, info = env.reset(seed=seed)
+        if rendered is not None:
+            rendered.start()
         first_frame = obs["pixels"]
         geometry, poses = sim.scene_geometry(), sim.body_poses()
         records, first = [], True
@@ -212,10 +230,55 @@ def run_env(
             geometry, poses, first = sim.scene_geometry(), next_poses, False
             if terminated or truncated:
                 obs, info = env.reset()
+                if rendered is not None:
+                    rendered.start()
                 geometry, poses, first = sim.scene_geometry(), sim.body_poses(), True
         return records, first_frame, seconds, ext.config
     finally:
+        if rendered is not None:
+            rendered.close()
         env.close()
+
+
+class RenderedFlow:
+    """A flow estimator for ``RENDERED_VARIANTS``: it ignores the 64 x 64 frames it is given
+    and estimates the flow on the same two states rendered at ``size`` (the previous one kept
+    from the last call or :meth:`start`), blanked outside the env's dilated foreground masks
+    as the defaults blank the 64 x 64 frames, then averages it back to 64 x 64. The render
+    happens inside the call, i.e. at the state the env has just stepped to."""
+
+    def __init__(self, base, method: Callable, size: int) -> None:
+        self.base, self.method, self.size = base, method, size
+        self._cache: dict = {}
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _frame(self) -> tuple[np.ndarray, np.ndarray]:
+        import cv2
+
+        image = _render_large(self.base.backend, self.size, self._cache)
+        mask = cv2.dilate(self.base.foreground.astype(np.uint8), np.ones((3, 3), np.uint8))
+        mask = cv2.resize(mask, (self.size, self.size), interpolation=cv2.INTER_NEAREST)
+        return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), mask
+
+    def start(self) -> None:
+        """Render the state an episode starts from (call after every env reset)."""
+        self._prev = self._frame()
+
+    def __call__(self, prev_rgb: np.ndarray, next_rgb: np.ndarray) -> np.ndarray:
+        import cv2
+
+        if self._prev is None:
+            raise RuntimeError("RenderedFlow.start() must follow every env reset")
+        (a, keep_a), (b, keep_b) = self._prev, self._frame()
+        self._prev = b, keep_b
+        flow = np.asarray(self.method(a * keep_a, b * keep_b), np.float32)
+        if self.size != 64:
+            flow = cv2.resize(flow, (64, 64), interpolation=cv2.INTER_AREA) * (64 / self.size)
+        return flow
+
+    def close(self) -> None:
+        for renderer in self._cache.values():
+            renderer.close()
 
 
 def evaluate(records: list[Step], config: AtomicConfig) -> Tally:
@@ -394,12 +457,36 @@ def _farneback(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return cv2.calcOpticalFlowFarneback(a, b, None, 0.5, 3, 9, 3, 5, 1.1, 0)
 
 
+def _contrib(name: str) -> Callable:
+    """A dense flow of OpenCV's contrib module (``opencv-contrib-python-headless``, which
+    replaces ``opencv-python-headless``: not a dependency of the project)."""
+    import cv2
+
+    make = {"TV-L1": cv2.optflow.createOptFlow_DualTVL1,
+            "DeepFlow": cv2.optflow.createOptFlow_DeepFlow,
+            "PCAFlow": cv2.optflow.createOptFlow_PCAFlow}[name]
+    method = make()
+    return lambda a, b: method.calc(a, b, None)
+
+
 FLOW_METHODS: dict[str, Callable[[], Callable]] = {
     "DIS medium, refinement 0, stride 4 (default)": lambda: _dis("medium", 0, 4),
     "DIS medium (stock)": lambda: _dis("medium", None, None),
     "DIS fast (stock)": lambda: _dis("fast", None, None),
     "Farneback": lambda: _farneback,
 }
+# (dense RLOF is left out: on these frames it ended the process with SIGSEGV)
+CONTRIB_FLOWS = ("TV-L1", "DeepFlow", "PCAFlow")
+
+
+def flow_methods() -> dict[str, Callable[[], Callable]]:
+    """The flows the study can run here: the contrib ones only where ``cv2.optflow`` exists."""
+    import cv2
+
+    methods = dict(FLOW_METHODS)
+    if hasattr(cv2, "optflow"):
+        methods.update({name: (lambda n=name: _contrib(n)) for name in CONTRIB_FLOWS})
+    return methods
 
 
 def _render_large(backend, size: int, cache: dict) -> np.ndarray:
@@ -424,12 +511,20 @@ def _render_large(backend, size: int, cache: dict) -> np.ndarray:
     return np.ascontiguousarray(np.flipud(image) if flip else image)
 
 
-def flow_study(env_id: str, steps: int, seed: int, noise: float) -> list[tuple[str, dict]]:
+def flow_study(
+    env_id: str, steps: int, seed: int, noise: float, methods: list[str] | None = None,
+    sizes: tuple[int, ...] = FLOW_SIZES,
+) -> list[tuple[str, dict]]:
     """Dense flow alone against the exact flow, over the robot's pixels of o_{t-1}: each method
     on the 64 x 64 frames and on frames rendered larger (flow averaged back to 64 x 64), with
-    and without the background blanked."""
+    and without the background blanked. ``methods``: names of :func:`flow_methods` (all of
+    them if None)."""
     import cv2
 
+    available = flow_methods()
+    unknown = sorted(set(methods or ()) - set(available))
+    if unknown:
+        raise ValueError(f"flow methods {unknown} are not available here: {sorted(available)}")
     env = gym.make(env_id)
     base, cache = env.unwrapped, {}
     try:
@@ -437,7 +532,8 @@ def flow_study(env_id: str, steps: int, seed: int, noise: float) -> list[tuple[s
         act = _policy(env, seed, noise)
         obs, info = env.reset(seed=seed)
         frames = {64: [obs["pixels"]]}
-        for size in FLOW_SIZES[1:]:
+        larger = [size for size in sizes if size != 64]
+        for size in larger:
             frames[size] = [_render_large(sim, size, cache)]
         masks, flows = [base.foreground.copy()], []
         geometry, poses = sim.scene_geometry(), sim.body_poses()
@@ -446,7 +542,7 @@ def flow_study(env_id: str, steps: int, seed: int, noise: float) -> list[tuple[s
             next_poses = sim.body_poses()
             flows.append(exact_flow(geometry, poses, next_poses, sim.camera_view()))
             frames[64].append(obs["pixels"])
-            for size in FLOW_SIZES[1:]:
+            for size in larger:
                 frames[size].append(_render_large(sim, size, cache))
             masks.append(base.foreground.copy())
             geometry, poses = sim.scene_geometry(), next_poses
@@ -461,8 +557,10 @@ def flow_study(env_id: str, steps: int, seed: int, noise: float) -> list[tuple[s
         [np.linalg.norm(f, axis=-1)[m] for f, m in zip(flows, masks, strict=False)]
     )))
     rows = [("zero flow", {"epe": zero, "ratio": 1.0, "ms": 0.0})]
-    for name, make in FLOW_METHODS.items():
-        for size in FLOW_SIZES:
+    for name, make in available.items():
+        if methods is not None and name not in methods:
+            continue
+        for size in sizes:
             for blank in (False, True):
                 epe, ms = _score_flow(make(), gray[size], masks, flows, size, blank)
                 label = f"{name} at {size}" + (", background blanked" if blank else "")
@@ -512,7 +610,10 @@ COLUMNS = (
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", nargs="+", default=list(drp_envs.ENV_IDS), help="env ids")
-    parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--variants", nargs="*", default=list(VARIANTS),
+                        choices=[*VARIANTS, *RENDERED_VARIANTS],
+                        help=f"default: all but {', '.join(RENDERED_VARIANTS)} (flow on frames "
+                             "rendered larger; deepflow needs opencv-contrib-python-headless)")
     parser.add_argument("--steps", type=int, default=150, help="steps per env and variant")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--noise", type=float, default=0.1, help="Meta-World action noise")
@@ -523,6 +624,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--flow-study", nargs="*", default=None, metavar="ENV",
                         help="also: flow methods alone, on 64 x 64 frames and on frames rendered "
                              "larger, on these envs (no ENV: WalkerRun, DrawerOpen)")
+    parser.add_argument("--flow-methods", nargs="+", default=None, metavar="NAME",
+                        help="--flow-study: only these methods (the contrib ones, TV-L1, "
+                             "DeepFlow, PCAFlow, need opencv-contrib-python-headless)")
+    parser.add_argument("--flow-sizes", nargs="+", type=int, default=list(FLOW_SIZES),
+                        choices=list(FLOW_SIZES), help="--flow-study: render sizes")
     args = parser.parse_args(argv)
     unknown = [e for e in args.envs if e not in drp_envs.ENV_IDS]
     if unknown or args.steps < 2:
@@ -544,10 +650,13 @@ def main(argv: list[str] | None = None) -> int:
         for env_id in study:
             print(f"\n{env_id}: dense flow alone over the robot's pixels, {args.steps} steps "
                   "(median end-point error px, ratio to zero flow, ms a pair)")
-            for label, row in flow_study(env_id, args.steps, args.seed, args.noise):
+            rows = flow_study(env_id, args.steps, args.seed, args.noise, args.flow_methods,
+                              tuple(args.flow_sizes))
+            for label, row in rows:
                 print(f"  {label:70s} {row['epe']:6.3f} {row['ratio']:6.2f} {row['ms']:7.2f}",
                       flush=True)
-        extra += ["--flow-study", *study]
+        extra += ["--flow-study", *study, "--flow-sizes", *map(str, args.flow_sizes)]
+        extra += ["--flow-methods", *args.flow_methods] if args.flow_methods else []
     if args.corpus:
         result = corpus_persistence(args.corpus, args.window, AtomicConfig(), args.seed,
                                     args.limit)
