@@ -125,11 +125,11 @@ class FinetuneConfig:
     eval_episode_steps: int | None = None  # override the evaluation episode length
     amp: bool = True  # bf16 autocast on CUDA (and on CPU where cpu_bf16 says)
     # bf16 autocast of imagination + actor-critic on CPUs with native bf16 (AMX / AVX512-BF16;
-    # ignored elsewhere); the world model stays float32 on CPU (docs/costs.md says why).
+    # ignored elsewhere).
     cpu_bf16: bool = True
-    # bf16 autocast of the world-model losses too on such CPUs (float32 weights; docs/speed.md:
-    # ~1.1-1.2x an update, not checked for learning, so off).
-    cpu_bf16_world_model: bool = False
+    # bf16 autocast of the world-model losses too on such CPUs (float32 weights, attention in
+    # float32; docs/speed.md: the small update ~1.1x faster, learning checked on two seeds).
+    cpu_bf16_world_model: bool = True
     fused_adam: bool = True  # PyTorch's fused Adam kernel where available (same update rule)
     memory_check: bool = True  # refuse a run whose update cannot fit (agents/memory.py)
 

@@ -112,7 +112,8 @@ def test_drp_train_step_runs_eq_7_8_9_with_the_bonus_in_the_reward_target(drp_wo
 def test_online_filter_reproduces_the_training_posterior(drp_world_model, monkeypatch):
     """Filtering a sequence step by step (acting) gives the posterior states the training path
     computes on the whole sequence, for the pre-trained model (z) and the ASDM (s). Sampling is
-    made deterministic (the mode) so that the two paths can be compared."""
+    made deterministic (the mode) and both paths run in float32 (the training path's bf16
+    autocast would round differently), so that the two paths can be compared."""
     from drp_models.rssm import RSSM
 
     def mode(self, logits):
@@ -121,6 +122,7 @@ def test_online_filter_reproduces_the_training_posterior(drp_world_model, monkey
 
     monkeypatch.setattr(RSSM, "_sample", mode)
     wm = drp_world_model
+    monkeypatch.setattr(wm.config, "amp", False)
     raw = make_batch(b=2, t=5, seed=4)
     raw["is_first"][1, 3] = True  # an episode boundary inside the second sequence
     batch = wm.to_torch(raw)
