@@ -128,8 +128,8 @@ class FinetuneConfig:
     # ignored elsewhere).
     cpu_bf16: bool = True
     # bf16 autocast of the world-model losses too on such CPUs (float32 weights, attention in
-    # float32; docs/speed.md: the small update ~1.1x faster, learning checked on two seeds).
-    cpu_bf16_world_model: bool = True
+    # float32; docs/speed.md: ~1.1x faster at one thread, slower at two; off).
+    cpu_bf16_world_model: bool = False
     fused_adam: bool = True  # PyTorch's fused Adam kernel where available (same update rule)
     memory_check: bool = True  # refuse a run whose update cannot fit (agents/memory.py)
 

@@ -27,8 +27,8 @@ Choices (documented deviations / details the paper leaves open):
   (``scratch``) have no bonus.
 - Each part has its own Adam (eps 1e-5) and its own gradient-norm clip (100); one backward pass of
   L_MAE^ft + L_dyn^ft + L_action, then every optimizer steps (their parameters are disjoint).
-- AMP: bf16 autocast on CUDA, and on CPUs with native bf16 unless ``cpu_bf16_world_model`` is
-  off (drp_models.runtime.device.autocast).
+- AMP: bf16 autocast on CUDA; on CPU only with ``cpu_bf16_world_model`` (off by default;
+  drp_models.runtime.device.autocast).
 """
 
 from __future__ import annotations
