@@ -33,6 +33,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from drp_models.attention import attend
@@ -187,8 +188,11 @@ class DualAttentionEncoder(nn.Module):
         positions, time_ok = clip_time(self.cfg, b, t, positions, segments, flow.device)
         ok = mask if visible is None else mask & visible
         dtype = self.patch_proj.weight.dtype
-        flow = torch.where(ok[..., None, None, None], flow.to(dtype) / self.cfg.flow_scale, 0.0)
-        tok = self.patch_proj(flow.reshape(b, t, k, -1))
+        flow = torch.where(ok[..., None, None, None], flow.to(dtype), 0.0)
+        # content embedding of flow / flow_scale, the scale folded into the weight (a division
+        # over every patch value cost more than the product itself)
+        proj = self.patch_proj
+        tok = F.linear(flow.reshape(b, t, k, -1), proj.weight / self.cfg.flow_scale, proj.bias)
         if self.coord_emb is not None:
             tok = tok + self.coord_emb(torch.where(ok[..., None], coords.to(dtype), 0.0))
         mat = self.mat_token.expand(b, t, 1, -1)

@@ -121,7 +121,9 @@ class MotionMAE(nn.Module):
         flow, coords, valid = atomic_inputs(batch)
         masked = self.sample_mask(valid, generator)
         pred = self.reconstruct(flow, coords, valid, masked, positions, segments)
-        target = torch.where(valid[..., None, None, None], flow.float() / self.cfg.flow_scale, 0.0)
+        target = torch.where(valid[..., None, None, None], flow.float(), 0.0)
+        if self.cfg.flow_scale != 1.0:  # (a division over every patch value costs)
+            target = target / self.cfg.flow_scale
         loss = mae_loss(pred, target, masked)
         n_valid = valid.sum().item()
         metrics = {

@@ -85,6 +85,23 @@ def test_causal_in_time():
     assert not torch.allclose(out.mat[:, t + 1:], base.mat[:, t + 1:], atol=1e-3)
 
 
+def test_flow_scale_divides_the_patches_and_the_mae_targets():
+    """flow_scale s: the encoder and the MAE read flow / s (the scale is folded into the
+    content embedding's weight), so s and flow * s give the outputs of 1 and flow."""
+    cfg = dataclasses.replace(SMALL, flow_scale=4.0)
+    batch = _batch(seed=6)
+    scaled = {**batch, "atomic_flow": batch["atomic_flow"] * 4.0}
+    torch.manual_seed(0)
+    mae = MotionMAE(cfg)
+    torch.manual_seed(0)
+    ref = MotionMAE(SMALL)
+    a, b = _run(mae.encoder.eval(), scaled), _run(ref.encoder.eval(), batch)
+    torch.testing.assert_close(a.mat, b.mat)
+    torch.testing.assert_close(a.tokens, b.tokens)
+    loss = mae.loss(scaled, torch.Generator().manual_seed(1))[0]
+    torch.testing.assert_close(loss, ref.loss(batch, torch.Generator().manual_seed(1))[0])
+
+
 def test_keypoint_permutation_symmetry():
     enc = _encoder()
     batch = _batch()
