@@ -16,7 +16,7 @@ def preprocess(pixels: Tensor) -> Tensor:
     """Table 5 "Image preprocess": linearly rescale uint8 [0, 255] to float [-0.5, 0.5]."""
     if pixels.dtype != torch.uint8:
         raise ValueError(f"preprocess expects uint8 pixels, got {pixels.dtype}")
-    return pixels.float() / 255.0 - 0.5
+    return pixels.float().div_(255.0).sub_(0.5)  # in place: no new tensor per operation
 
 
 def postprocess(image: Tensor) -> Tensor:
@@ -39,8 +39,11 @@ def image_nll(mean: Tensor, target: Tensor) -> Tensor:
         raise ValueError(f"image_nll: mean {tuple(mean.shape)} != target {tuple(target.shape)}")
     if mean.dim() < 3:
         raise ValueError(f"image_nll expects [..., H, W, C], got {tuple(mean.shape)}")
-    nll = 0.5 * (mean.float() - target) ** 2 + _HALF_LOG_2PI
-    return nll.sum(dim=(-3, -2, -1)).mean()
+    # sum over pixels of 0.5 (mean - target)^2 + ln sqrt(2 pi), averaged over the leading dims;
+    # the squared error summed in one fused pass
+    frames = math.prod(mean.shape[:-3])
+    squared = nn.functional.mse_loss(mean.float(), target, reduction="sum")
+    return 0.5 * squared / frames + _HALF_LOG_2PI * math.prod(mean.shape[-3:])
 
 
 class MLP(nn.Module):

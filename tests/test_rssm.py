@@ -127,6 +127,16 @@ def test_conv_encoder_decoder_shapes_and_nll():
     assert torch.equal(postprocess(x), px)
     # unit-variance Gaussian: at the target, -ln p is the normaliser per pixel
     assert image_nll(x, px).item() == pytest.approx(64 * 64 * 3 * 0.5 * math.log(2 * math.pi))
+    # elsewhere: per frame, the sum over pixels of 0.5 (mean - x)^2 + ln sqrt(2 pi); mean over
+    # frames. The target is read in the [-0.5, 0.5] scale from uint8 or float alike.
+    assert torch.equal(x, px.float() / 255.0 - 0.5)
+    mean = img.detach().requires_grad_()
+    by_pixel = (0.5 * (mean - x) ** 2 + 0.5 * math.log(2 * math.pi)).sum((-3, -2, -1)).mean()
+    nll = image_nll(mean, px)
+    torch.testing.assert_close(nll, by_pixel)
+    torch.testing.assert_close(image_nll(mean, x), by_pixel)
+    grad, = torch.autograd.grad(nll, mean)
+    torch.testing.assert_close(grad, (mean - x).detach() / 6)
     with pytest.raises(ValueError, match="64, 64, 3"):
         enc(torch.zeros(2, 32, 32, 3))
     with pytest.raises(ValueError, match="uint8"):
