@@ -17,8 +17,9 @@ Presets (``for_env(env_id, preset)``):
 - ``"small"``: runs on two CPU cores. It changes exactly the fields in :data:`SMALL_PRESET`:
   ASDM RSSM (deter/hidden 200, 16 x 16 latents), adapter width, heads (2 x 200), conv depth 16 of
   the context encoder/decoder (and of the scratch image encoder), batch 16 and sequence length 32,
-  and the image terms of Eq. 8-9 estimated on a quarter of each sequence's frames
-  (``decode_fraction``). Everything else (learning rates, horizon, discount, prefill, ...) stays
+  the image terms of Eq. 8-9 estimated on a quarter of each sequence's frames
+  (``decode_fraction``) and L_MAE^ft (Eq. 7) on a quarter of the batch's sequences
+  (``mae_fraction``). Everything else (learning rates, horizon, discount, prefill, ...) stays
   at the paper's value.
 """
 
@@ -128,8 +129,8 @@ class FinetuneConfig:
     # ignored elsewhere).
     cpu_bf16: bool = True
     # bf16 autocast of the world-model losses too on such CPUs (float32 weights, attention in
-    # float32; docs/speed.md: ~1.1x faster at one thread, slower at two; off).
-    cpu_bf16_world_model: bool = False
+    # float32; docs/speed.md has its speed and learning checks).
+    cpu_bf16_world_model: bool = True
     fused_adam: bool = True  # PyTorch's fused Adam kernel where available (same update rule)
     memory_check: bool = True  # refuse a run whose update cannot fit (agents/memory.py)
 
@@ -137,6 +138,9 @@ class FinetuneConfig:
     # Fraction of each sequence's frames whose image term (Eq. 8 and 9) is decoded; the rest
     # of the losses use every frame. 1.0 is the paper's loss; below 1 an unbiased estimate.
     decode_fraction: float = 1.0
+    # Fraction of the batch's sequences whose L_MAE^ft (Eq. 7) is computed (a random subset
+    # each update); a^agg and the other losses use every sequence. 1.0 is the paper's loss.
+    mae_fraction: float = 1.0
 
     def __post_init__(self) -> None:
         if self.benchmark not in BENCHMARKS:
@@ -164,6 +168,8 @@ class FinetuneConfig:
             raise ValueError(f"agg_window must be >= 1, got {self.agg_window}")
         if not 0.0 < self.decode_fraction <= 1.0:
             raise ValueError(f"decode_fraction must be in (0, 1], got {self.decode_fraction}")
+        if not 0.0 < self.mae_fraction <= 1.0:
+            raise ValueError(f"mae_fraction must be in (0, 1], got {self.mae_fraction}")
         if not 0.0 <= self.context_drop < 1.0:
             raise ValueError(f"context_drop must be in [0, 1), got {self.context_drop}")
         if self.adapter_dim % self.adapter_heads or self.adapter_group_dim % self.adapter_heads:
@@ -223,8 +229,9 @@ SMALL_PRESET: dict[str, Any] = {
     "reward_layers": 2, "reward_units": 200,
     "cnn_depth": 16, "adapter_dim": 200, "adapter_group_dim": 32, "adapter_heads": 4,
     "context_heads": 2, "batch_size": 16, "seq_len": 32,
-    # CPU budget: decode a quarter of each sequence's frames for the image terms (docs/costs.md)
-    "decode_fraction": 0.25,
+    # CPU budget (docs/costs.md): decode a quarter of each sequence's frames for the image
+    # terms, and score L_MAE^ft on a quarter of the batch's sequences
+    "decode_fraction": 0.25, "mae_fraction": 0.25,
 }
 
 

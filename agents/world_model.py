@@ -27,8 +27,8 @@ Choices (documented deviations / details the paper leaves open):
   (``scratch``) have no bonus.
 - Each part has its own Adam (eps 1e-5) and its own gradient-norm clip (100); one backward pass of
   L_MAE^ft + L_dyn^ft + L_action, then every optimizer steps (their parameters are disjoint).
-- AMP: bf16 autocast on CUDA; on CPU only with ``cpu_bf16_world_model`` (off by default;
-  drp_models.runtime.device.autocast).
+- AMP: bf16 autocast on CUDA; on CPU with ``cpu_bf16_world_model`` where the CPU has native
+  bf16 (drp_models.runtime.device.autocast).
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ from agents.variants import Variant
 from drp_envs.atomic import ATOMIC_KEYS
 from drp_models.config import ImageConfig
 from drp_models.context import ContextDecoder, ContextEncoder
-from drp_models.latent_dynamics import sample_frames, select_frames
+from drp_models.latent_dynamics import sample_frames, sample_rows, select_frames
 from drp_models.networks import MLP, ConvEncoder, image_nll
 from drp_models.optim import adam
 from drp_models.rssm import RSSM, RSSMState
@@ -234,7 +234,12 @@ class WorldModel(nn.Module):
         return a_agg[:, context - start:]
 
     def mae_loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        """L_MAE^ft (Eq. 7) on the training sequences, cut into pre-training-like clips."""
+        """L_MAE^ft (Eq. 7) on the training sequences, cut into pre-training-like clips: on
+        ``mae_fraction`` of them (a random subset, at least one) when that is below 1."""
+        rows = sample_rows(batch["is_first"].shape[0], self.config.mae_fraction, self.generator,
+                           self.device)
+        if rows is not None:
+            batch = {k: v[rows] for k, v in batch.items()}
         is_first = batch["is_first"]
         step = batch.get("episode_step")
         if step is None:

@@ -40,6 +40,15 @@ def sample_frames(batch: int, steps: int, fraction: float, generator: torch.Gene
     return noise.argsort(dim=1)[:, :k].sort(dim=1).values.to(device)
 
 
+def sample_rows(batch: int, fraction: float, generator: torch.Generator | None,
+                device: torch.device | str) -> Tensor | None:
+    """ceil(fraction * batch) distinct random row indices (sorted), or None when
+    ``fraction >= 1`` (every row)."""
+    if fraction >= 1.0:
+        return None
+    return sample_frames(1, batch, fraction, generator, device)[0]
+
+
 class LatentDynamicsModel(nn.Module):
     """Conv encoder + RSSM (action = a^agg, or none) + conv decoder; :meth:`loss` is L_dyn.
 

@@ -109,6 +109,37 @@ def test_drp_train_step_runs_eq_7_8_9_with_the_bonus_in_the_reward_target(drp_wo
                                                      strict=True))
 
 
+def test_mae_fraction_scores_a_random_subset_of_the_sequences():
+    """mae_fraction < 1: L_MAE^ft (Eq. 7) is the loss of ceil(fraction * B) distinct sequences
+    of the batch, drawn anew each update; at 1 every sequence, and no draw is made."""
+    from drp_models.latent_dynamics import sample_rows
+
+    torch.manual_seed(0)
+    cfg = FinetuneConfig.for_env("DRP/Reach-v0", "tiny", mae_fraction=0.5)
+    wm = WorldModel(cfg, get_variant("drp"), 4, DRPModel(get_preset("small")), seed=0)
+    batch = wm.to_torch(make_batch(b=4, seed=5))
+    state = wm.generator.get_state()
+    loss, m = wm.mae_loss(batch)
+    # 8 of the 16 valid tokens of each of frames 1-3 (frame 0 has none) of two sequences
+    assert m["mae_masked"] == 2 * 3 * 8
+    wm.generator.set_state(state)
+    rows = sample_rows(4, 0.5, wm.generator, "cpu")
+    assert rows.shape == (2,) and len(set(rows.tolist())) == 2
+    wm.config.mae_fraction = 1.0
+    ref, _ = wm.mae_loss({k: v[rows] for k, v in batch.items()})
+    torch.testing.assert_close(loss, ref)
+    picks = set()
+    for _ in range(20):
+        picks.add(tuple(sample_rows(4, 0.5, wm.generator, "cpu").tolist()))
+    assert len(picks) > 1  # a new subset each update
+    state = wm.generator.get_state()
+    assert sample_rows(4, 1.0, wm.generator, "cpu") is None
+    assert torch.equal(state, wm.generator.get_state())
+    assert wm.mae_loss(batch)[1]["mae_masked"] == 4 * 3 * 8
+    with pytest.raises(ValueError, match="mae_fraction"):
+        FinetuneConfig(mae_fraction=0.0)
+
+
 def test_online_filter_reproduces_the_training_posterior(drp_world_model, monkeypatch):
     """Filtering a sequence step by step (acting) gives the posterior states the training path
     computes on the whole sequence, for the pre-trained model (z) and the ASDM (s). Sampling is
