@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,7 @@ import numpy as np
 
 from agents.evaluation import random_policy, run_episodes
 from agents.finetuner import Finetuner
+from agents.persistence import ResumeMismatchError
 from agents.plotting import run_curve
 from drp_models.runtime.atomic_write import atomic_write, write_text
 
@@ -112,6 +114,25 @@ def _eval_env_kwargs(ft: Finetuner) -> dict[str, Any]:
     return {} if steps is None else {"max_episode_steps": steps}
 
 
+def _open_run(run: Path, env_id: str, **kwargs: Any) -> Finetuner:
+    """The demo's run in ``run``: resumed when the folder holds a demo run of these settings
+    (an interrupted ``make demo`` goes on where it stopped). A run made with other settings, e.g.
+    by a version of drp with other defaults, is moved aside to ``run.previous`` (``-2``, ...) and
+    the demo starts afresh."""
+    try:
+        return Finetuner.from_env(env_id, logdir=run, **kwargs)
+    except ResumeMismatchError as err:
+        aside = run.with_name(f"{run.name}.previous")
+        n = 1
+        while aside.exists():
+            n += 1
+            aside = run.with_name(f"{run.name}.previous-{n}")
+        run.rename(aside)
+        print(f"{run} held a run made with other settings ({'; '.join(err.problems)}): moved "
+              f"it to {aside}, starting afresh", file=sys.stderr)
+        return Finetuner.from_env(env_id, logdir=run, **kwargs)
+
+
 def run_demo(
     out_dir: str | Path = "runs/demo",
     steps: int = DEMO_STEPS,
@@ -129,8 +150,8 @@ def run_demo(
     """
     out = Path(out_dir)
     start = time.time()
-    ft = Finetuner.from_env(env_id, pretrained=pretrained, variant="drp", preset=preset,
-                            seed=seed, logdir=out / "run", **{**DEMO_OVERRIDES, **overrides})
+    ft = _open_run(out / "run", env_id, pretrained=pretrained, variant="drp", preset=preset,
+                   seed=seed, **{**DEMO_OVERRIDES, **overrides})
     try:
         ft.train(steps)
         eval_seed = 10_000 + seed  # episodes never seen in training, the same for both policies

@@ -50,7 +50,12 @@ _LISTED = 8  # differences spelled out in an error; the rest are counted
 
 
 class ResumeMismatchError(ValueError):
-    """A run folder is resumed with arguments that contradict the stored run."""
+    """A run folder is resumed with arguments that contradict the stored run; ``problems``
+    lists the differences."""
+
+    def __init__(self, message: str, problems: list[str] | None = None) -> None:
+        super().__init__(message)
+        self.problems = list(problems or [])
 
 
 def replay_file_name(env_steps: int) -> str:
@@ -263,8 +268,7 @@ def resume_changes(
         raise ResumeMismatchError(
             f"{ft.logdir} holds a run that these arguments contradict ({'; '.join(problems)}): "
             "leave them out to resume it as it is, pass the run's values (its config.json), or "
-            "use another --logdir"
-        )
+            "use another --logdir", problems)
     return applied
 
 

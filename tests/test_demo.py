@@ -94,6 +94,22 @@ def test_evaluation_video_has_the_episodes_frames(demo):
     assert np.abs(frames[-1].astype(int) - frames[0].astype(int)).mean() > 0.5  # it moves
 
 
+def test_demo_resumes_its_run_and_sets_aside_one_made_with_other_settings(small_pretrained,
+                                                                       tmp_path, capsys):
+    """Run again with the same settings, the demo resumes its finished run (no new update);
+    with other settings (say, a newer version's defaults) it moves the old run aside and
+    starts afresh instead of refusing."""
+    kwargs = dict(steps=25, episodes=1, pretrained=str(small_pretrained), env_id=ENV, **TINY)
+    first = run_demo(tmp_path, **kwargs)
+    again = run_demo(tmp_path, **kwargs)
+    assert again["updates"] == first["updates"] and not (tmp_path / "run.previous").exists()
+    fresh = run_demo(tmp_path, **{**kwargs, "horizon": 2})
+    assert (tmp_path / "run.previous" / "config.json").exists()
+    assert "moved it to" in capsys.readouterr().err
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["finetune"]["horizon"] == 2 and fresh["env_steps"] == 25
+
+
 def test_demo_command_defaults():
     import argparse
 
