@@ -34,6 +34,7 @@ from torch.distributions import Normal, TanhTransform, TransformedDistribution
 from torch.nn import functional as F
 
 from agents.config import FinetuneConfig
+from drp_models.latent_dynamics import sample_rows
 from drp_models.networks import MLP
 from drp_models.optim import adam
 from drp_models.rssm import RSSMState
@@ -181,12 +182,16 @@ class ActorCritic(nn.Module):
         return actor_loss, critic_loss, metrics
 
     def train_step(self, world_model: nn.Module, start: RSSMState) -> dict[str, float]:
-        """Imagine from the posterior ``start`` [B, T] (flattened) and update critic and actor.
+        """Imagine from the posterior ``start`` [B, T] (flattened; ``imagine_fraction`` of its
+        states, drawn at random, when that is below 1) and update critic and actor.
 
         Under bf16 autocast on CUDA (``amp``) and on CPUs with native bf16 (``cpu_bf16``)."""
         cfg = self.config
         flat = start.detach().reshape_lead(-1)
         device = flat.deter.device
+        rows = sample_rows(flat.deter.shape[0], cfg.imagine_fraction, None, device)
+        if rows is not None:  # imagination from a random subset of the starts
+            flat = flat.index(rows)
         with autocast(device, cpu=cfg.cpu_bf16) if cfg.amp else contextlib.nullcontext():
             actor_loss, critic_loss, metrics = self.losses(world_model, flat)
         actor_params = list(self.actor.parameters())

@@ -18,8 +18,9 @@ Presets (``for_env(env_id, preset)``):
   ASDM RSSM (deter/hidden 200, 16 x 16 latents), adapter width, heads (2 x 200), conv depth 16 of
   the context encoder/decoder (and of the scratch image encoder), batch 16 and sequence length 32,
   the image terms of Eq. 8-9 estimated on a quarter of each sequence's frames
-  (``decode_fraction``) and L_MAE^ft (Eq. 7) on a quarter of the batch's sequences
-  (``mae_fraction``). Everything else (learning rates, horizon, discount, prefill, ...) stays
+  (``decode_fraction``), L_MAE^ft (Eq. 7) on a quarter of the batch's sequences
+  (``mae_fraction``) and imagination from half of the posterior states
+  (``imagine_fraction``). Everything else (learning rates, horizon, discount, prefill, ...) stays
   at the paper's value.
 """
 
@@ -141,6 +142,9 @@ class FinetuneConfig:
     # Fraction of the batch's sequences whose L_MAE^ft (Eq. 7) is computed (a random subset
     # each update); a^agg and the other losses use every sequence. 1.0 is the paper's loss.
     mae_fraction: float = 1.0
+    # Fraction of the posterior states (B x T) that imagination starts from (a random subset
+    # each update). 1.0 is DreamerV2's: every state.
+    imagine_fraction: float = 1.0
 
     def __post_init__(self) -> None:
         if self.benchmark not in BENCHMARKS:
@@ -168,8 +172,9 @@ class FinetuneConfig:
             raise ValueError(f"agg_window must be >= 1, got {self.agg_window}")
         if not 0.0 < self.decode_fraction <= 1.0:
             raise ValueError(f"decode_fraction must be in (0, 1], got {self.decode_fraction}")
-        if not 0.0 < self.mae_fraction <= 1.0:
-            raise ValueError(f"mae_fraction must be in (0, 1], got {self.mae_fraction}")
+        for name in ("mae_fraction", "imagine_fraction"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1], got {getattr(self, name)}")
         if not 0.0 <= self.context_drop < 1.0:
             raise ValueError(f"context_drop must be in [0, 1), got {self.context_drop}")
         if self.adapter_dim % self.adapter_heads or self.adapter_group_dim % self.adapter_heads:
@@ -230,8 +235,8 @@ SMALL_PRESET: dict[str, Any] = {
     "cnn_depth": 16, "adapter_dim": 200, "adapter_group_dim": 32, "adapter_heads": 4,
     "context_heads": 2, "batch_size": 16, "seq_len": 32,
     # CPU budget (docs/costs.md): decode a quarter of each sequence's frames for the image
-    # terms, and score L_MAE^ft on a quarter of the batch's sequences
-    "decode_fraction": 0.25, "mae_fraction": 0.25,
+    # terms, score L_MAE^ft on a quarter of the batch's sequences, imagine from half the states
+    "decode_fraction": 0.25, "mae_fraction": 0.25, "imagine_fraction": 0.5,
 }
 
 

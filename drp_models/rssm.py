@@ -30,7 +30,7 @@ class RSSMState:
     stoch: Tensor
     logits: Tensor
 
-    def index(self, idx: int | slice | tuple) -> RSSMState:
+    def index(self, idx: int | slice | tuple | Tensor) -> RSSMState:
         """Index the leading axes of every field, e.g. ``state.index((slice(None), t))``."""
         return RSSMState(self.deter[idx], self.stoch[idx], self.logits[idx])
 

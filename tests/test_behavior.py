@@ -123,6 +123,29 @@ def test_train_steps_isolate_parameters():
         metrics["behavior/critic_loss"])
 
 
+def test_imagine_fraction_starts_from_a_random_subset_of_the_states(monkeypatch):
+    cfg, wm, ac = _scratch_setup()
+    start = wm.rssm.initial(8)
+    start.deter += torch.arange(8.0)[:, None]  # tell the states apart
+    seen = []
+
+    def imagine(world_model, state, horizon):
+        seen.append(state.deter[:, 0].tolist())
+        return original(world_model, state, horizon)
+
+    original = ac.imagine
+    monkeypatch.setattr(ac, "imagine", imagine)
+    ac.train_step(wm, start)
+    assert sorted(seen[-1]) == list(range(8))  # 1.0: every state
+    cfg.imagine_fraction = 0.25
+    for _ in range(6):
+        ac.train_step(wm, start)
+    assert all(len(rows) == 2 and len(set(rows)) == 2 for rows in seen[1:])
+    assert len({tuple(sorted(rows)) for rows in seen[1:]}) > 1  # drawn anew each update
+    with pytest.raises(ValueError, match="imagine_fraction"):
+        FinetuneConfig(imagine_fraction=1.5)
+
+
 def test_target_critic_copied_every_n_updates():
     cfg, wm, ac = _scratch_setup()
     ac.config.target_update_every = 2
