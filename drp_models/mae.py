@@ -42,9 +42,10 @@ def mae_loss(pred: Tensor, target: Tensor, masked: Tensor) -> Tensor:
             f"mae_loss: masked {tuple(masked.shape)} must match the leading dims of "
             f"{tuple(pred.shape)}"
         )
-    sq = (pred.float() - target.float()).pow(2).flatten(masked.dim()).sum(-1)
-    m = masked.to(sq.dtype)
-    return (sq * m).sum() / m.sum().clamp(min=1.0)
+    # only the scored patches are read: one gather each, then one fused squared-error sum
+    # (the other patches of ``target`` may hold anything, e.g. the raw flow of invalid slots)
+    sq = nn.functional.mse_loss(pred[masked].float(), target[masked].float(), reduction="sum")
+    return sq / masked.sum().clamp(min=1).to(sq.dtype)
 
 
 def random_token_mask(valid: Tensor, ratio: float, generator: torch.Generator | None = None
@@ -121,7 +122,7 @@ class MotionMAE(nn.Module):
         flow, coords, valid = atomic_inputs(batch)
         masked = self.sample_mask(valid, generator)
         pred = self.reconstruct(flow, coords, valid, masked, positions, segments)
-        target = torch.where(valid[..., None, None, None], flow.float(), 0.0)
+        target = flow  # mae_loss reads the masked patches only, and masked implies valid
         if self.cfg.flow_scale != 1.0:  # (a division over every patch value costs)
             target = target / self.cfg.flow_scale
         loss = mae_loss(pred, target, masked)

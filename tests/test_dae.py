@@ -168,6 +168,11 @@ def test_mae_loss_ignores_invalid_patches():
     changed["atomic_flow"][invalid] = 50.0
     loss_b, _ = mae.loss(changed, torch.Generator().manual_seed(7))
     assert loss_a.item() == loss_b.item()
+    changed["atomic_flow"][invalid] = float("nan")  # not even read into the loss or its gradient
+    loss_c, _ = mae.loss(changed, torch.Generator().manual_seed(7))
+    loss_c.backward()
+    assert loss_c.item() == loss_a.item()
+    assert all(torch.isfinite(p.grad).all() for p in mae.parameters() if p.grad is not None)
     n_valid = int((~invalid).sum())
     assert 0 < m["mae_masked"] < n_valid
 
