@@ -12,9 +12,7 @@ z_t = (h_t, s_t): h_t the deterministic GRU state, s_t ``stoch`` one-hot categor
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Sequence
-from contextlib import AbstractContextManager
 from dataclasses import dataclass
 
 import torch
@@ -113,15 +111,6 @@ def categorical_kl(logits_p: Tensor, logits_q: Tensor) -> Tensor:
     logp = logits_p.log_softmax(-1)
     logq = logits_q.log_softmax(-1)
     return (logp.exp() * (logp - logq)).sum((-2, -1))
-
-
-def _float32_on_cpu(ref: Tensor) -> AbstractContextManager:
-    """A float32 region where ``ref`` is on CPU under autocast: the filtering loop's many small
-    steps gain nothing from CPU bf16 and pay casts around each operation (the update ~3% faster
-    in float32)."""
-    if ref.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
-        return torch.autocast("cpu", enabled=False)
-    return contextlib.nullcontext()
 
 
 class RSSM(nn.Module):
@@ -259,15 +248,6 @@ class RSSM(nn.Module):
             )
         if state is None:
             state = self.initial(b)
-        with _float32_on_cpu(embed):
-            return self._filter(embed, action, is_first, state)
-
-    def _filter(self, embed: Tensor, action: Tensor | None, is_first: Tensor, state: RSSMState
-                ) -> tuple[RSSMState, RSSMState]:
-        """:meth:`observe` past its checks."""
-        b, t = embed.shape[:2]
-        p = self._param().dtype  # the state in the weights' dtype (float32 in the region above)
-        state = RSSMState(state.deter.to(p), state.stoch.to(p), state.logits)
         # obs_step over the sequence, rearranged (the same function, tests/test_fast_paths.py):
         # the first layers' input-side halves (a_{t-1}, o_t) for all steps at once, and the
         # prior's head p(s_t | h_t), which the recursion does not read, after the loop.

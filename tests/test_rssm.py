@@ -56,26 +56,6 @@ def test_is_first_resets_state_and_action():
     assert not torch.allclose(post_c.deter, post_a.deter)
 
 
-def test_observe_filters_in_float32_under_cpu_autocast():
-    rssm = _rssm()
-    b, t = 3, 5
-    g = torch.Generator().manual_seed(1)
-    # inputs a bf16 encoder could have produced, so both paths read the same values
-    embed = torch.randn(b, t, 7, generator=g).bfloat16()
-    action = torch.randn(b, t, 3, generator=g).bfloat16()
-    is_first = torch.zeros(b, t, dtype=torch.bool)
-    is_first[1, 2] = True
-    torch.manual_seed(0)
-    ref_post, ref_prior = rssm.observe(embed.float(), action.float(), is_first)
-    torch.manual_seed(0)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        post, prior = rssm.observe(embed, action, is_first)
-    for got, ref in ((post, ref_post), (prior, ref_prior)):
-        for name in ("deter", "stoch", "logits"):
-            assert getattr(got, name).dtype == torch.float32
-            assert torch.equal(getattr(got, name), getattr(ref, name))
-
-
 def test_action_free_rssm():
     rssm = _rssm(action_dim=0)
     post, prior = rssm.observe(torch.randn(2, 4, 7), None, torch.zeros(2, 4, dtype=torch.bool))
