@@ -170,9 +170,7 @@ class FinetuneConfig:
             raise ValueError(f"z_grad must be one of {Z_GRADS}, got {self.z_grad!r}")
         if self.agg_window < 1:
             raise ValueError(f"agg_window must be >= 1, got {self.agg_window}")
-        if not 0.0 < self.decode_fraction <= 1.0:
-            raise ValueError(f"decode_fraction must be in (0, 1], got {self.decode_fraction}")
-        for name in ("mae_fraction", "imagine_fraction"):
+        for name in ("decode_fraction", "mae_fraction", "imagine_fraction"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in (0, 1], got {getattr(self, name)}")
         if not 0.0 <= self.context_drop < 1.0:
