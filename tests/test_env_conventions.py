@@ -4,6 +4,7 @@ parent, pickling, use after close, render modes, RecordVideo."""
 import copy
 import os
 import pickle
+import select
 import signal
 import subprocess
 import sys
@@ -78,30 +79,49 @@ BUSY_PARENT = (
 )
 
 
+def _read_pids(stream, count: int, seconds: float) -> list[int]:
+    """The first ``count`` pids the parent prints, or fewer if it goes quiet for ``seconds``."""
+    pids: list[int] = []
+    deadline = time.monotonic() + seconds
+    while len(pids) < count:
+        left = deadline - time.monotonic()
+        if left <= 0 or not select.select([stream], [], [], left)[0]:
+            break
+        line = stream.readline()
+        if not line:  # the parent ended
+            break
+        pids += [int(p) for p in line.split()]
+    return pids
+
+
 @pytest.mark.parametrize("code", [VECTOR_PARENT, BUSY_PARENT], ids=["vector", "busy"])
 def test_workers_exit_when_their_parent_is_killed(code, tmp_path):
     script = tmp_path / "parent.py"  # a file: spawn re-imports the main module
     script.write_text(code)
     env = {**os.environ, "PYTHONPATH": ROOT}
-    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
-                              env=env)
-    try:
-        workers = [int(p) for p in parent.stdout.readline().split()]
-        while len(workers) < 2:
-            workers += [int(p) for p in parent.stdout.readline().split()]
-        assert all(_alive(p) for p in workers)
-        parent.send_signal(signal.SIGKILL)
-        parent.wait(10)
-        deadline = time.monotonic() + 20
-        while any(_alive(p) for p in workers) and time.monotonic() < deadline:
-            time.sleep(0.2)
-        left = [p for p in workers if _alive(p)]
-        for p in left:
-            os.kill(p, signal.SIGKILL)  # do not leave them behind even when the test fails
-        assert not left, f"workers {left} outlived their parent"
-    finally:
-        if parent.poll() is None:
-            parent.kill()
+    with open(tmp_path / "stderr.txt", "w+") as stderr:
+        parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
+                                  stderr=stderr, text=True, env=env)
+        workers: list[int] = []
+        try:
+            workers = _read_pids(parent.stdout, 2, seconds=180)
+            stderr.seek(0)
+            assert len(workers) == 2, f"the workers did not start: {stderr.read()[-3000:]}"
+            assert all(_alive(p) for p in workers)
+            parent.send_signal(signal.SIGKILL)
+            parent.wait(10)
+            deadline = time.monotonic() + 20
+            while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+                time.sleep(0.2)
+            left = [p for p in workers if _alive(p)]
+            assert not left, f"workers {left} outlived their parent"
+        finally:
+            for p in workers:  # do not leave them behind even when the test fails
+                if _alive(p):
+                    os.kill(p, signal.SIGKILL)
+            if parent.poll() is None:
+                parent.kill()
+                parent.wait(10)
 
 
 @pytest.mark.parametrize("env_id", ["DRP/WalkerRun-v0", "DRP/Reach-v0"])
