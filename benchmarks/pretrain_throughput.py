@@ -103,7 +103,10 @@ def worker(args: argparse.Namespace) -> dict:
     extra = {"decode_fraction": cfg.decode_fraction} if hasattr(cfg, "decode_fraction") else {}
     masking = torch.Generator(device=device).manual_seed(0)
     batch = synthetic_batch(model_cfg, args.batch_size, args.seq_len, device)
-    amp = autocast(device) if cfg.amp else contextlib.nullcontext()
+    if hasattr(cfg, "autocast"):  # this tree's precision (amp, cpu_bf16)
+        amp = cfg.autocast(device)
+    else:
+        amp = autocast(device) if cfg.amp else contextlib.nullcontext()
     stages = STAGES[args.stage]
 
     def update() -> None:

@@ -20,7 +20,6 @@ Distributed helpers: :mod:`drp_models.runtime.distributed`. Command line:
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import os
@@ -54,7 +53,6 @@ from drp_models.runtime.checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
-from drp_models.runtime.device import autocast
 from drp_models.runtime.distributed import (
     Distributed,
     barrier,
@@ -224,7 +222,7 @@ def _pretrain(cfg: PretrainConfig, logdir: Path) -> Path:
     logger = RunLogger(logdir, config={**cfg.to_dict(), "torch_threads": torch.get_num_threads(),
                                        "resume_changes": resume_log},
                        resume_step=step, rank=ctx.rank)
-    amp = autocast(device) if cfg.amp else contextlib.nullcontext()
+    amp = cfg.autocast(device)
     local_batch = cfg.batch_size // ctx.world_size
     bar = tqdm(total=cfg.steps, initial=step, desc="pretrain", unit="step",
                disable=not cfg.progress or ctx.rank != 0)

@@ -13,17 +13,22 @@ L_dyn only, whatever the schedule.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from drp_models.config import ModelConfig, config_from_dict, config_to_dict, get_preset
+from drp_models.runtime.device import autocast
 
 # PretrainConfig fields a resumed run takes from the new arguments (how long it runs, how often it
 # logs and saves, where it runs); any other difference from the stored run is an error.
 APPLIED_ON_RESUME = ("steps", "log_every", "save_every", "keep_checkpoints", "progress",
-                     "device", "amp")
+                     "device", "amp", "cpu_bf16")
 SCHEDULES = ("sequential", "joint", "deconstruct")
 DECONSTRUCT = ("deconstruct",)
 RECOMPOSE = ("recompose",)
@@ -56,7 +61,9 @@ class PretrainConfig:
         save_every: steps between checkpoints.
         keep_checkpoints: newest checkpoints kept on disk.
         seed: seeds the weights, the masking and the clip sampler.
-        amp: bf16 autocast on CUDA (never on CPU).
+        amp: bf16 autocast on CUDA (float32 weights, the loss in float32).
+        cpu_bf16: with ``amp``, bf16 autocast on CPU too, where the CPU computes bf16 natively
+            (AMX / AVX512-BF16; elsewhere it is ignored). Attention stays in float32.
         device: default: cuda if available, else cpu.
         decode_fraction: fraction of each clip's frames whose image term of L_dyn (Eq. 6) is
             decoded: 1.0 is the paper's loss, below 1 an unbiased estimate at that fraction of
@@ -82,6 +89,7 @@ class PretrainConfig:
     keep_checkpoints: int = 2
     seed: int = 0
     amp: bool = True
+    cpu_bf16: bool = False
     device: str | None = None
     decode_fraction: float = 1.0
     fused_adam: bool = True
@@ -104,6 +112,12 @@ class PretrainConfig:
                              f"{self.decode_fraction}")
         if self.lr <= 0 or self.adam_eps <= 0 or self.grad_clip <= 0:
             raise ValueError("PretrainConfig.lr, adam_eps and grad_clip must be > 0")
+
+    def autocast(self, device: torch.device) -> AbstractContextManager:
+        """The precision region of the losses on ``device`` (``amp``, ``cpu_bf16``)."""
+        if not self.amp:
+            return contextlib.nullcontext()
+        return autocast(device, cpu=self.cpu_bf16)
 
     def model_config(self) -> ModelConfig:
         """The model config of the run: ``model`` if given, else the preset's."""

@@ -22,6 +22,7 @@ from drp_models.pretrain_cli import add_command, config_from_args, main
 from drp_models.pretrain_config import PretrainConfig, stages_at
 from drp_models.pretrained import load_pretrained
 from drp_models.runtime.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from drp_models.runtime.device import cpu_bf16_supported
 from drp_models.runtime.run_folder import read_metrics
 
 REPO = Path(__file__).resolve().parents[1]
@@ -174,15 +175,28 @@ def test_two_process_ddp_run_keeps_parameters_in_sync(corpus, tmp_path):
     assert (logdir / "pretrained" / "model.safetensors").is_file()
 
 
-def test_both_losses_fall_on_a_tiny_corpus(corpus, tmp_path):
+@pytest.mark.parametrize("cpu_bf16", [False, True], ids=["float32", "cpu-bf16"])
+def test_both_losses_fall_on_a_tiny_corpus(corpus, tmp_path, cpu_bf16):
     _, cache = corpus
-    pretrain(run_config(cache, steps=40, lr=2e-3, save_every=40), tmp_path / "r")
+    pretrain(run_config(cache, steps=40, lr=2e-3, save_every=40, cpu_bf16=cpu_bf16),
+             tmp_path / "r")
     entries = read_metrics(tmp_path / "r")
     # -ln p(o|z) of a unit-variance Gaussian has the floor 0.5 ln(2 pi) per pixel value
     floors = {"pretrain/mae_loss": 0.0, "pretrain/dyn_loss": 64 * 64 * 3 * 0.5 * np.log(2 * np.pi)}
     for name, floor in floors.items():
         values = np.array([e[name] for e in entries]) - floor
         assert values[-8:].mean() < 0.7 * values[:8].mean(), name
+
+
+def test_the_losses_autocast_as_amp_and_cpu_bf16_say():
+    cpu = torch.device("cpu")
+    native = cpu_bf16_supported()
+    for amp, cpu_bf16, expected in [(True, False, False), (False, True, False),
+                                    (True, True, native)]:
+        with PretrainConfig(amp=amp, cpu_bf16=cpu_bf16).autocast(cpu):
+            assert torch.is_autocast_enabled("cpu") == expected, (amp, cpu_bf16)
+            y = torch.nn.functional.linear(torch.ones(2, 3), torch.ones(4, 3))
+            assert y.dtype == (torch.bfloat16 if expected else torch.float32)
 
 
 def test_cli_builds_the_config_and_rejects_bad_input(corpus, tmp_path, capsys):
