@@ -29,23 +29,26 @@ def atomic_inputs(batch: dict) -> tuple[Tensor, Tensor, Tensor]:
     return batch["atomic_flow"], batch["atomic_coords"], batch["atomic_mask"]
 
 
-def mae_loss(pred: Tensor, target: Tensor, masked: Tensor) -> Tensor:
+def mae_loss(pred: Tensor, target: Tensor, masked: Tensor | None = None) -> Tensor:
     """Eq. 5: mean over the masked valid patches of ||u_hat - u||_2^2.
 
     pred, target [*lead, *patch]; masked bool [*lead], true for the patches to score (the caller
-    excludes invalid ones). With no scored patch the loss is 0 (still differentiable).
+    excludes invalid ones). ``masked=None``: ``pred`` and ``target`` are [N, *patch], the N
+    scored patches already gathered. With no scored patch the loss is 0 (still differentiable).
     """
     if pred.shape != target.shape:
         raise ValueError(f"mae_loss: pred {tuple(pred.shape)} != target {tuple(target.shape)}")
-    if tuple(pred.shape[: masked.dim()]) != tuple(masked.shape):
-        raise ValueError(
-            f"mae_loss: masked {tuple(masked.shape)} must match the leading dims of "
-            f"{tuple(pred.shape)}"
-        )
-    # only the scored patches are read: one gather each, then one fused squared-error sum
-    # (the other patches of ``target`` may hold anything, e.g. the raw flow of invalid slots)
-    sq = nn.functional.mse_loss(pred[masked].float(), target[masked].float(), reduction="sum")
-    return sq / masked.sum().clamp(min=1).to(sq.dtype)
+    if masked is not None:
+        if tuple(pred.shape[: masked.dim()]) != tuple(masked.shape):
+            raise ValueError(
+                f"mae_loss: masked {tuple(masked.shape)} must match the leading dims of "
+                f"{tuple(pred.shape)}"
+            )
+        # only the scored patches are read (the others of ``target`` may hold anything, e.g.
+        # the raw flow of invalid slots)
+        pred, target = pred[masked], target[masked]
+    sq = nn.functional.mse_loss(pred.float(), target.float(), reduction="sum")  # one fused sum
+    return sq / max(pred.shape[0], 1)
 
 
 def random_token_mask(valid: Tensor, ratio: float, generator: torch.Generator | None = None
@@ -95,6 +98,11 @@ class MotionMAE(nn.Module):
         ``valid`` is the bool atomic_mask.
 
         ``positions`` / ``segments``: the clip's time structure (``dae.clip_time``)."""
+        return self._patches(self._decode(flow, coords, valid, masked, positions, segments))
+
+    def _decode(self, flow: Tensor, coords: Tensor, valid: Tensor, masked: Tensor,
+                positions: Tensor | None, segments: Tensor | None) -> Tensor:
+        """The decoder's keypoint tokens [B, T, K, decoder_dim] before its output head."""
         out = self.encoder(flow, coords, valid, visible=~masked, positions=positions,
                            segments=segments)
         b, t, k = valid.shape
@@ -109,9 +117,12 @@ class MotionMAE(nn.Module):
         key_ok = torch.cat([torch.ones_like(valid[..., :1]), valid], 2)
         for block in self.dec_blocks:
             z = block(z, key_ok, time_ok)
-        pred = self.dec_out(self.dec_norm(z[:, :, 1:]))
+        return z[:, :, 1:]
+
+    def _patches(self, tokens: Tensor) -> Tensor:
+        """The output head: decoder tokens [..., decoder_dim] -> patches [..., P, P, 2]."""
         p = self.cfg.patch_size
-        return pred.reshape(b, t, k, p, p, 2)
+        return self.dec_out(self.dec_norm(tokens)).reshape(*tokens.shape[:-1], p, p, 2)
 
     def loss(self, batch: dict, generator: torch.Generator | None = None,
              positions: Tensor | None = None, segments: Tensor | None = None
@@ -121,16 +132,18 @@ class MotionMAE(nn.Module):
         ``dae.clip_time``)."""
         flow, coords, valid = atomic_inputs(batch)
         masked = self.sample_mask(valid, generator)
-        pred = self.reconstruct(flow, coords, valid, masked, positions, segments)
-        target = flow  # mae_loss reads the masked patches only, and masked implies valid
-        if self.cfg.flow_scale != 1.0:  # (a division over every patch value costs)
+        tokens = self._decode(flow, coords, valid, masked, positions, segments)
+        pred = self._patches(tokens[masked])  # the head runs on the scored tokens alone
+        target = flow[masked]  # masked implies valid: no invalid slot is read
+        if self.cfg.flow_scale != 1.0:
             target = target / self.cfg.flow_scale
-        loss = mae_loss(pred, target, masked)
+        loss = mae_loss(pred, target)
         n_valid = valid.sum().item()
+        n_masked = pred.shape[0]
         metrics = {
             "mae_loss": loss.item(),
-            "mae_masked": float(masked.sum().item()),
-            "mae_mask_frac": float(masked.sum().item()) / max(n_valid, 1),
+            "mae_masked": float(n_masked),
+            "mae_mask_frac": n_masked / max(n_valid, 1),
         }
         return loss, metrics
 

@@ -154,6 +154,7 @@ def test_mae_loss_hand_case():
     other[0, 1] = -100.0  # an unmasked patch's target does not count
     assert mae_loss(pred, other, masked).item() == pytest.approx(6.5)
     assert mae_loss(pred, target, torch.zeros_like(masked)).item() == 0.0
+    assert mae_loss(pred[masked], target[masked]).item() == pytest.approx(6.5)  # gathered
     with pytest.raises(ValueError, match="masked"):
         mae_loss(pred, target, torch.ones(2, 3, dtype=torch.bool))
 
@@ -281,3 +282,24 @@ def test_bad_inputs_raise():
         MotionMAE(SMALL).aggregate({"atomic_flow": batch["atomic_flow"]})
     with pytest.raises(ValueError, match="divisible"):
         DAEConfig(dim=30, heads=4)
+
+
+def test_loss_is_eq5_of_the_reconstruction_with_its_gradient():
+    """The loss runs the output head on the masked tokens alone: the same value and gradients
+    as Eq. 5 over the full reconstruction."""
+    torch.manual_seed(0)
+    mae = MotionMAE(SMALL)
+    batch = _batch(seed=4)
+    loss, metrics = mae.loss(batch, torch.Generator().manual_seed(5))
+    grads = torch.autograd.grad(loss, list(mae.parameters()), allow_unused=True)
+    masked = mae.sample_mask(batch["atomic_mask"], torch.Generator().manual_seed(5))
+    pred = mae.reconstruct(batch["atomic_flow"], batch["atomic_coords"], batch["atomic_mask"],
+                           masked)
+    ref = mae_loss(pred, batch["atomic_flow"], masked)
+    ref_grads = torch.autograd.grad(ref, list(mae.parameters()), allow_unused=True)
+    assert metrics["mae_masked"] == masked.sum().item() > 0
+    torch.testing.assert_close(loss, ref)
+    for g, r in zip(grads, ref_grads, strict=True):
+        assert (g is None) == (r is None)
+        if g is not None:
+            torch.testing.assert_close(g, r)
