@@ -3,11 +3,12 @@
 For a model preset and batch size, a ``DRPModel`` is trained on synthetic clips with the shapes
 `ClipSampler.sample` returns (pixels uint8 [B, T, 64, 64, 3], atomic_flow [B, T, K, P, P, 2],
 ...) as the loop of ``drp_models.pretrain`` does it: ``DRPModel.losses`` of the stage,
-gradient clipping, Adam (bf16 autocast on CUDA). The data pipeline is left out
-(`ClipSampler.sample` costs well under a millisecond). Stages: ``deconstruct`` (L_MAE, Eq. 5),
-``recompose`` (L_dyn, Eq. 6, through a^agg into the DAE) and ``joint``; the default sequential
-schedule spends ``deconstruct_fraction`` (0.5) of its steps on the first and the rest on the
-second, so the ``schedule`` row is their mean. Each measurement runs in a fresh process.
+gradient clipping, Adam (the tree's autocast: bf16 on CUDA, and on CPU with ``cpu_bf16``).
+The data pipeline is left out (`ClipSampler.sample` costs well under a millisecond).
+Stages: ``deconstruct`` (L_MAE, Eq. 5), ``recompose`` (L_dyn, Eq. 6, through a^agg into the
+DAE) and ``joint``; the default sequential schedule spends ``deconstruct_fraction`` (0.5) of
+its steps on the first and the rest on the second, so the ``schedule`` row is their mean.
+Each measurement runs in a fresh process.
 
 ``--baseline-ref REF`` times REF (checked out into a temporary worktree) and this tree in
 turns, ``--rounds`` rounds, and prints every round and the median speed-up. ``--set

@@ -89,7 +89,7 @@ class PretrainConfig:
     keep_checkpoints: int = 2
     seed: int = 0
     amp: bool = True
-    cpu_bf16: bool = False
+    cpu_bf16: bool = True
     device: str | None = None
     decode_fraction: float = 1.0
     fused_adam: bool = True
