@@ -79,19 +79,24 @@ BUSY_PARENT = (
 )
 
 
-def _read_pids(stream, count: int, seconds: float) -> list[int]:
-    """The first ``count`` pids the parent prints, or fewer if it goes quiet for ``seconds``."""
-    pids: list[int] = []
+def _read_pids(fd: int, count: int, seconds: float) -> list[int]:
+    """The first ``count`` pids the parent prints on pipe ``fd``, or fewer if it goes quiet for
+    ``seconds`` or ends (the raw descriptor: no buffer can hold a line back from ``select``)."""
+    out = b""
+
+    def whole_lines() -> list[bytes]:  # a pid cut in two by the pipe is not read yet
+        return out[: out.rfind(b"\n") + 1].split()
+
     deadline = time.monotonic() + seconds
-    while len(pids) < count:
+    while len(whole_lines()) < count:
         left = deadline - time.monotonic()
-        if left <= 0 or not select.select([stream], [], [], left)[0]:
+        if left <= 0 or not select.select([fd], [], [], left)[0]:
             break
-        line = stream.readline()
-        if not line:  # the parent ended
+        chunk = os.read(fd, 4096)
+        if not chunk:  # the parent ended
             break
-        pids += [int(p) for p in line.split()]
-    return pids
+        out += chunk
+    return [int(p) for p in whole_lines()]
 
 
 @pytest.mark.parametrize("code", [VECTOR_PARENT, BUSY_PARENT], ids=["vector", "busy"])
@@ -101,10 +106,10 @@ def test_workers_exit_when_their_parent_is_killed(code, tmp_path):
     env = {**os.environ, "PYTHONPATH": ROOT}
     with open(tmp_path / "stderr.txt", "w+") as stderr:
         parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
-                                  stderr=stderr, text=True, env=env)
+                                  stderr=stderr, env=env)
         workers: list[int] = []
         try:
-            workers = _read_pids(parent.stdout, 2, seconds=180)
+            workers = _read_pids(parent.stdout.fileno(), 2, seconds=180)
             stderr.seek(0)
             assert len(workers) == 2, f"the workers did not start: {stderr.read()[-3000:]}"
             assert all(_alive(p) for p in workers)
