@@ -38,6 +38,7 @@ from torch import Tensor, nn
 
 from drp_models.attention import attend
 from drp_models.config import DAEConfig
+from drp_models.runtime.device import compute_dtype
 
 
 @dataclass
@@ -188,11 +189,14 @@ class DualAttentionEncoder(nn.Module):
         positions, time_ok = clip_time(self.cfg, b, t, positions, segments, flow.device)
         ok = mask if visible is None else mask & visible
         dtype = self.patch_proj.weight.dtype
-        flow = torch.where(ok[..., None, None, None], flow.to(dtype), 0.0)
+        # the patches in the dtype the embedding computes in (a copy: the caller's flow is not
+        # touched), invalid / hidden ones zeroed in place (half the time of a `where`)
+        flow = flow.reshape(b, t, k, -1).to(compute_dtype(flow.device, dtype), copy=True)
+        flow.masked_fill_(~ok[..., None], 0.0)
         # content embedding of flow / flow_scale, the scale folded into the weight (a division
         # over every patch value cost more than the product itself)
         proj = self.patch_proj
-        tok = F.linear(flow.reshape(b, t, k, -1), proj.weight / self.cfg.flow_scale, proj.bias)
+        tok = F.linear(flow, proj.weight / self.cfg.flow_scale, proj.bias)
         if self.coord_emb is not None:
             tok = tok + self.coord_emb(torch.where(ok[..., None], coords.to(dtype), 0.0))
         mat = self.mat_token.expand(b, t, 1, -1)

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from drp_models.config import ImageConfig
+from drp_models.runtime.device import compute_dtype
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -99,9 +100,38 @@ class ConvEncoder(nn.Module):
         if pixels.dim() < 3 or tuple(pixels.shape[-3:]) != (s, s, c):
             raise ValueError(f"ConvEncoder expects [..., {s}, {s}, {c}], got {tuple(pixels.shape)}")
         lead = pixels.shape[:-3]
-        x = _as_float_image(pixels).reshape(-1, s, s, c).permute(0, 3, 1, 2)
-        x = x.contiguous(memory_format=torch.channels_last)
-        return self.net(x).reshape(*lead, self.embed_dim)
+        x = pixels.reshape(-1, s, s, c).permute(0, 3, 1, 2)
+        first, last = self.net[0], self.net[-2]
+        if pixels.dtype == torch.uint8:
+            # the preprocessing (x / 255 - 0.5) folded into the first conv, which has no
+            # padding: conv(x / 255 - 0.5; W, b) = conv(x; W / 255, b - 0.5 sum W), the same
+            # map without a float32 copy of the frames (0..255 are exact in bf16 and fp16)
+            dtype = compute_dtype(x.device, first.weight.dtype)
+            x = x.to(dtype, memory_format=torch.channels_last)
+            weight = first.weight / 255.0
+            bias = first.bias - 0.5 * first.weight.sum((1, 2, 3))
+            x = nn.functional.conv2d(x, weight, bias, first.stride)
+        else:
+            x = first(x.float().contiguous(memory_format=torch.channels_last))
+        x = self.net[1:-2](x)
+        y = self.net[-1](_conv_by_patches(x, last))  # [N, positions, channels]
+        return y.transpose(1, 2).reshape(*lead, self.embed_dim)  # flattened as (C, H, W)
+
+
+def _conv_by_patches(x: Tensor, conv: nn.Conv2d) -> Tensor:
+    """``conv`` (no padding, no dilation) of x [N, C, H, W] as one matrix product over its
+    input patches: [N, H_out * W_out, C_out], positions in row-major order.
+
+    For the encoder's last layer (a 2 x 2 output) this is the same map as the convolution,
+    several times faster with its backward on CPU than the library's kernel."""
+    (kh, kw), (sh, sw) = conv.kernel_size, conv.stride
+    h_out = (x.shape[2] - kh) // sh + 1
+    w_out = (x.shape[3] - kw) // sw + 1
+    xh = x.permute(0, 2, 3, 1)  # [N, H, W, C]: a view of a channels-last map
+    patches = torch.stack([xh[:, i * sh:i * sh + kh, j * sw:j * sw + kw]
+                           for i in range(h_out) for j in range(w_out)], 1)
+    weight = conv.weight.permute(0, 2, 3, 1).reshape(conv.out_channels, -1)  # (kh, kw, C)
+    return nn.functional.linear(patches.flatten(2), weight, conv.bias)
 
 
 class ConvDecoder(nn.Module):

@@ -10,7 +10,7 @@ from drp_models.attention import attend
 from drp_models.config import ImageConfig, RSSMConfig
 from drp_models.context import ContextDecoder, ContextEncoder, CrossAttention
 from drp_models.latent_dynamics import sample_frames, select_frames
-from drp_models.networks import ConvDecoder, image_nll
+from drp_models.networks import ConvDecoder, ConvEncoder, image_nll, preprocess
 from drp_models.optim import adam
 from drp_models.rssm import RSSM
 
@@ -22,6 +22,25 @@ def test_conv_decoder_first_layer_as_a_matrix_product():
     plain = dec.net(dec.linear(feat.reshape(15, 40)).reshape(15, 128, 1, 1))
     torch.testing.assert_close(dec(feat), plain.permute(0, 2, 3, 1).reshape(3, 5, 64, 64, 3),
                                atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("uint8", [True, False])
+def test_conv_encoder_matches_the_plain_conv_stack_with_its_gradients(uint8):
+    """The encoder folds the preprocessing into its first conv (uint8 frames) and computes its
+    last conv as a product over patches: the same map, and the same gradients, as the library's
+    convolutions on the preprocessed frames."""
+    torch.manual_seed(0)
+    enc = ConvEncoder(ImageConfig(cnn_depth=4))
+    pixels = torch.randint(0, 256, (2, 3, 64, 64, 3), dtype=torch.uint8)
+    plain_in = preprocess(pixels).reshape(6, 64, 64, 3).permute(0, 3, 1, 2)
+    plain = enc.net(plain_in).reshape(2, 3, enc.embed_dim)  # flattened as (C, H, W)
+    out = enc(pixels if uint8 else preprocess(pixels))
+    torch.testing.assert_close(out, plain, atol=1e-5, rtol=1e-5)
+    weights = [p for p in enc.parameters()]
+    grads = torch.autograd.grad(out.square().sum(), weights)
+    plain_grads = torch.autograd.grad(plain.square().sum(), weights)
+    for g, ref in zip(grads, plain_grads, strict=True):
+        torch.testing.assert_close(g, ref, atol=1e-4, rtol=1e-4)
 
 
 def _plain_cross_attention(layer: CrossAttention, x, context, frames):

@@ -39,6 +39,14 @@ def no_autocast(device: torch.device | str) -> AbstractContextManager:
     return torch.autocast(device_type=torch.device(device).type, enabled=False)
 
 
+def compute_dtype(device: torch.device | str, default: torch.dtype) -> torch.dtype:
+    """The dtype a product on ``device`` computes in here: the autocast dtype inside an
+    autocast region of that device type, else ``default`` (e.g. the weights' dtype). Inputs
+    converted to it once are not cast again by the operation."""
+    kind = torch.device(device).type
+    return torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else default
+
+
 def cpu_bf16_supported() -> bool:
     """Whether this CPU computes bf16 natively (AMX tiles or AVX512-BF16)."""
     cpu = getattr(torch, "cpu", None)
