@@ -30,6 +30,10 @@ from drp_models.runtime.device import autocast
 APPLIED_ON_RESUME = ("steps", "log_every", "save_every", "keep_checkpoints", "progress",
                      "device", "amp", "cpu_bf16")
 SCHEDULES = ("sequential", "joint", "deconstruct")
+# decode_fraction when none is given: the small preset decodes a quarter of each clip's frames
+# for L_dyn's image term, as its fine-tuning does (docs/speed.md has the learning check); the
+# paper preset every frame.
+PRESET_DECODE_FRACTION = {"small": 0.25, "paper": 1.0}
 DECONSTRUCT = ("deconstruct",)
 RECOMPOSE = ("recompose",)
 JOINT = ("deconstruct", "recompose")
@@ -67,7 +71,7 @@ class PretrainConfig:
         device: default: cuda if available, else cpu.
         decode_fraction: fraction of each clip's frames whose image term of L_dyn (Eq. 6) is
             decoded: 1.0 is the paper's loss, below 1 an unbiased estimate at that fraction of
-            the decoder's cost.
+            the decoder's cost. None: the preset's (0.25 for small, 1.0 for paper).
         fused_adam: PyTorch's fused Adam kernel where available (the same update rule).
         progress: a tqdm progress bar (rank 0).
     """
@@ -91,7 +95,7 @@ class PretrainConfig:
     amp: bool = True
     cpu_bf16: bool = True
     device: str | None = None
-    decode_fraction: float = 1.0
+    decode_fraction: float | None = None
     fused_adam: bool = True
     progress: bool = True
 
@@ -107,6 +111,8 @@ class PretrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"PretrainConfig.{name} must be an int >= 1, got {value!r}")
+        if self.decode_fraction is None:
+            self.decode_fraction = PRESET_DECODE_FRACTION.get(self.preset, 1.0)
         if not 0.0 < self.decode_fraction <= 1.0:
             raise ValueError(f"PretrainConfig.decode_fraction must be in (0, 1], got "
                              f"{self.decode_fraction}")

@@ -199,6 +199,22 @@ def test_the_losses_autocast_as_amp_and_cpu_bf16_say():
             assert y.dtype == (torch.bfloat16 if expected else torch.float32)
 
 
+def test_decode_fraction_defaults_to_the_presets_and_takes_a_given_value():
+    assert PretrainConfig(preset="small").decode_fraction == 0.25
+    assert PretrainConfig(preset="paper").decode_fraction == 1.0
+    assert PretrainConfig(preset="small", decode_fraction=1.0).decode_fraction == 1.0
+    assert PretrainConfig(preset="small").to_dict()["decode_fraction"] == 0.25
+    parser = argparse.ArgumentParser()
+    add_command(parser.add_subparsers(dest="command"))
+    given = parser.parse_args(["pretrain", "--data", "d", "--logdir", "l",
+                               "--decode-fraction", "1.0"])
+    assert config_from_args(given).decode_fraction == 1.0
+    default = parser.parse_args(["pretrain", "--data", "d", "--logdir", "l"])
+    assert config_from_args(default).decode_fraction == 0.25
+    with pytest.raises(ValueError, match="decode_fraction must be in"):
+        PretrainConfig(decode_fraction=0.0)
+
+
 def test_cli_builds_the_config_and_rejects_bad_input(corpus, tmp_path, capsys):
     _, cache = corpus
     parser = argparse.ArgumentParser()
