@@ -78,12 +78,62 @@ class Attention(nn.Module):
 
     def forward(self, xq: Tensor, xkv: Tensor, allowed: Tensor) -> Tensor:
         """xq [N, Lq, d], xkv [N, Lk, d], allowed bool broadcastable to [N, 1, Lq, Lk]."""
-        n, lq, d = xq.shape
+        return self.out(self.mix(self.q(xq), self.kv(xkv), allowed))
+
+    def mix(self, q: Tensor, kv: Tensor, allowed: Tensor) -> Tensor:
+        """The heads' attention of projected queries q [N, Lq, d] over projected keys and
+        values kv [N, Lk, 2d]: [N, Lq, d], before the output projection."""
+        n, lq, d = q.shape
         h = self.heads
-        q = self.q(xq).reshape(n, lq, h, d // h).transpose(1, 2)
-        k, v = self.kv(xkv).reshape(n, -1, 2, h, d // h).permute(2, 0, 3, 1, 4)
-        y = attend(q, k, v, allowed)
-        return self.out(y.transpose(1, 2).reshape(n, lq, d))
+        q = q.reshape(n, lq, h, d // h).transpose(1, 2)
+        k, v = kv.reshape(n, -1, 2, h, d // h).permute(2, 0, 3, 1, 4)
+        return attend(q, k, v, allowed).transpose(1, 2).reshape(n, lq, d)
+
+
+@dataclass
+class TokenPacking:
+    """The tokens of each frame that take part (valid and visible) moved to the front, so that
+    the per-token work skips the others: they are never keys and their outputs are discarded,
+    so no other output depends on them.
+
+    ok: bool [B, T, V], the packed slots that hold a token (V = the most tokens any frame
+    keeps; the rest are padding); full_ok: bool [B, T, K], the tokens that take part; rows:
+    long [B * T * V], the row of [B * T * K] each packed slot reads; source: long [B * T * K],
+    the packed row each token reads back (B * T * V, a zero row, for those taking no part)."""
+
+    ok: Tensor
+    full_ok: Tensor
+    rows: Tensor
+    source: Tensor
+
+    @staticmethod
+    def of(ok: Tensor) -> TokenPacking | None:
+        """The packing of ok bool [B, T, K], or None when it would save less than a quarter
+        of the slots (the packing's copies would cost more than they save)."""
+        b, t, k = ok.shape
+        keep = max(int(ok.sum(-1).max()) if ok.numel() else 0, 1)  # one slot at least
+        if keep > 0.75 * k:
+            return None
+        order = (~ok).to(torch.uint8).argsort(dim=-1, stable=True)  # taking part first, k order
+        index = order[..., :keep]
+        frame = torch.arange(b * t, device=ok.device).reshape(b, t, 1)
+        rows = (frame * k + index).reshape(-1)
+        slot = order.argsort(-1)  # each keypoint's place in the order: < keep if it takes part
+        source = torch.where(ok, frame * keep + slot, b * t * keep).reshape(-1)
+        return TokenPacking(ok.gather(-1, index), ok, rows, source)
+
+    def pack(self, x: Tensor) -> Tensor:
+        """x [B, T, K, *rest] -> [B, T, V, *rest]."""
+        b, t, v = self.ok.shape
+        flat = x.reshape(-1, *x.shape[3:])
+        return flat.index_select(0, self.rows).reshape(b, t, v, *x.shape[3:])
+
+    def unpack(self, x: Tensor) -> Tensor:
+        """x [B, T, V, *rest] -> [B, T, K, *rest], zeros where a token takes no part."""
+        b, t, k = self.full_ok.shape
+        flat = x.reshape(-1, *x.shape[3:])
+        flat = torch.cat([flat, flat.new_zeros(1, *x.shape[3:])])
+        return flat.index_select(0, self.source).reshape(b, t, k, *x.shape[3:])
 
 
 class DualAttentionBlock(nn.Module):
@@ -102,9 +152,13 @@ class DualAttentionBlock(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
 
     def forward(self, z: Tensor, key_ok: Tensor, time_ok: Tensor | None = None,
-                mat_only: bool = False) -> Tensor:
+                mat_only: bool = False, packing: TokenPacking | None = None) -> Tensor:
         """z [B, T, N, d]; key_ok bool [B, T, N]: which tokens may be attended; time_ok bool
         [B, T, T] (optional): frame t may read frame s (default: s <= t, one causal clip).
+
+        ``packing``: z holds [MAT] and the packed tokens of :class:`TokenPacking` (N = 1 + V);
+        the inter-frame attention, which follows each keypoint across frames, then runs on the
+        full token axis (its projections on the packed tokens).
 
         ``mat_only``: return only the [MAT] rows, [B, T, 1, d]. They are the same numbers as
         the full block's: a token's update reads the other tokens only as keys of the
@@ -123,16 +177,30 @@ class DualAttentionBlock(nn.Module):
             ok = key_ok.reshape(b * t, 1, 1, n)
             z = z + self.intra(x, x, ok).reshape(b, t, n, d)  # Eq. 17 (IntraAttn, Eq. 14)
         if self.use_inter:
-            x = self.norm_inter(z).permute(0, 2, 1, 3).reshape(b * n, t, d)
+            x = self.norm_inter(z)
+            q, kv = self.inter.q(x), self.inter.kv(x)
+            if packing is not None and not mat_only:  # each keypoint's track, all K slots
+                q, kv = _unpack_tokens(packing, q), _unpack_tokens(packing, kv)
+                key_ok = torch.cat([key_ok[:, :, :1], packing.full_ok], 2)
+                n = q.shape[2]
             if time_ok is None:
                 time_ok = torch.ones(t, t, dtype=torch.bool, device=z.device).tril()[None]
             when = time_ok.expand(b, t, t)[:, None].expand(-1, n, -1, -1).reshape(b * n, 1, t, t)
             keys = key_ok.permute(0, 2, 1).reshape(b * n, 1, 1, t)
             eye = torch.eye(t, dtype=torch.bool, device=z.device)
             allowed = (when & keys) | eye  # Eq. 16 causal mask; self always allowed
-            y = self.inter(x, x, allowed).reshape(b, n, t, d).permute(0, 2, 1, 3)
-            z = z + y  # Eq. 18
+            q = q.permute(0, 2, 1, 3).reshape(b * n, t, d)
+            kv = kv.permute(0, 2, 1, 3).reshape(b * n, t, 2 * d)
+            y = self.inter.mix(q, kv, allowed).reshape(b, n, t, d).permute(0, 2, 1, 3)
+            if packing is not None and not mat_only:
+                y = torch.cat([y[:, :, :1], packing.pack(y[:, :, 1:])], 2)
+            z = z + self.inter.out(y)  # Eq. 18
         return z + self.mlp(self.norm_mlp(z))  # Eq. 19
+
+
+def _unpack_tokens(packing: TokenPacking, x: Tensor) -> Tensor:
+    """[B, T, 1 + V, c] ([MAT], packed tokens) -> [B, T, 1 + K, c]."""
+    return torch.cat([x[:, :, :1], packing.unpack(x[:, :, 1:])], 2)
 
 
 def clip_time(cfg: DAEConfig, batch: int, steps: int, positions: Tensor | None,
@@ -189,9 +257,15 @@ class DualAttentionEncoder(nn.Module):
         positions, time_ok = clip_time(self.cfg, b, t, positions, segments, flow.device)
         ok = mask if visible is None else mask & visible
         dtype = self.patch_proj.weight.dtype
+        # the tokens that take part (valid, visible) packed to the front of each frame when
+        # that saves work (the MAE's pass: half of them are hidden)
+        packing = TokenPacking.of(ok)
+        flow = flow.reshape(b, t, k, -1)
+        if packing is not None:
+            flow, coords, ok = packing.pack(flow), packing.pack(coords), packing.ok
         # the patches in the dtype the embedding computes in (a copy: the caller's flow is not
         # touched), invalid / hidden ones zeroed in place (half the time of a `where`)
-        flow = flow.reshape(b, t, k, -1).to(compute_dtype(flow.device, dtype), copy=True)
+        flow = flow.to(compute_dtype(flow.device, dtype), copy=packing is None)
         flow.masked_fill_(~ok[..., None], 0.0)
         # content embedding of flow / flow_scale, the scale folded into the weight (a division
         # over every patch value cost more than the product itself)
@@ -209,7 +283,7 @@ class DualAttentionEncoder(nn.Module):
         mat_only = not tokens and self.cfg.use_intra
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            z = block(z, key_ok, time_ok, mat_only=mat_only and i == last)
+            z = block(z, key_ok, time_ok, mat_only=mat_only and i == last, packing=packing)
         if not self.cfg.use_intra:  # [MAT] reads its frame by a mean of the valid tokens
             weight = ok[..., None].to(z.dtype)
             pooled = (z[:, :, 1:] * weight).sum(2) / weight.sum(2).clamp(min=1.0)
@@ -217,5 +291,6 @@ class DualAttentionEncoder(nn.Module):
         if not tokens:
             return DAEOutput(mat=self.norm(z[:, :, 0]), tokens=None)
         z = self.norm(z)
-        out = torch.where(ok[..., None], z[:, :, 1:], 0.0)
-        return DAEOutput(mat=z[:, :, 0], tokens=out)
+        if packing is not None:
+            return DAEOutput(mat=z[:, :, 0], tokens=packing.unpack(z[:, :, 1:]))
+        return DAEOutput(mat=z[:, :, 0], tokens=torch.where(ok[..., None], z[:, :, 1:], 0.0))

@@ -51,15 +51,16 @@ def test_shapes_small_forward_and_paper_instantiation():
 def test_aggregate_only_gives_the_full_forwards_mat(switch):
     """tokens=False computes the last block for [MAT] alone: the same a^agg, with gradients
     reaching the same parameters, in clips cut into segments as fine-tuning cuts them."""
-    enc = _encoder(dataclasses.replace(SMALL, **switch))
+    enc = _encoder(dataclasses.replace(SMALL, **switch)).double()  # no float32 rounding noise
     batch = _batch(seed=3, t=12)
     positions = (torch.arange(12) % 5).expand(B, 12)
     segments = (torch.arange(12) // 5).expand(B, 12)
-    args = (batch["atomic_flow"], batch["atomic_coords"], batch["atomic_mask"])
+    args = (batch["atomic_flow"].double(), batch["atomic_coords"].double(),
+            batch["atomic_mask"])
     full = enc(*args, positions=positions, segments=segments)
     agg = enc(*args, positions=positions, segments=segments, tokens=False)
     assert agg.tokens is None
-    torch.testing.assert_close(agg.mat, full.mat, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(agg.mat, full.mat, atol=1e-10, rtol=1e-10)
     grads = []
     for out in (full, agg):
         enc.zero_grad()
@@ -67,7 +68,7 @@ def test_aggregate_only_gives_the_full_forwards_mat(switch):
         grads.append({n: p.grad.clone() for n, p in enc.named_parameters() if p.grad is not None})
     assert grads[0].keys() == grads[1].keys()
     for name, g in grads[0].items():
-        torch.testing.assert_close(grads[1][name], g, atol=1e-4, rtol=1e-4, msg=name)
+        torch.testing.assert_close(grads[1][name], g, atol=1e-9, rtol=1e-9, msg=name)
 
 
 def test_causal_in_time():

@@ -6,10 +6,12 @@ import math
 import pytest
 import torch
 
+from drp_models import dae
 from drp_models.attention import attend
-from drp_models.config import ImageConfig, RSSMConfig
+from drp_models.config import DAEConfig, ImageConfig, RSSMConfig
 from drp_models.context import ContextDecoder, ContextEncoder, CrossAttention
 from drp_models.latent_dynamics import sample_frames, select_frames
+from drp_models.mae import MotionMAE
 from drp_models.networks import ConvDecoder, ConvEncoder, image_nll, preprocess
 from drp_models.optim import adam
 from drp_models.rssm import RSSM
@@ -151,6 +153,39 @@ def test_attention_under_cpu_bf16_autocast_matches_float32_and_returns_bf16():
     torch.testing.assert_close(out.float(), reference, atol=3e-2, rtol=3e-2)
     torch.testing.assert_close(grad_bf16, grad_q, atol=5e-2, rtol=5e-2)
     torch.testing.assert_close(attend(q, k, v, mask), reference)
+
+
+@pytest.mark.parametrize("ablation", [{}, {"use_intra": False}, {"use_inter": False}])
+def test_dae_packing_the_tokens_that_take_part_keeps_outputs_and_gradients(ablation,
+                                                                            monkeypatch):
+    """The MAE pass packs the valid visible tokens of each frame: the same [MAT], the same
+    per-keypoint outputs (zero for the others) and the same gradients as computing every
+    token; NaN in invalid slots stays out."""
+    torch.manual_seed(0)
+    cfg = DAEConfig(dim=32, depth=2, heads=4, decoder_dim=16, decoder_depth=1, decoder_heads=2,
+                    num_points=6, patch_size=4, **ablation)
+    mae = MotionMAE(cfg).double()  # float64: no rounding noise between the two orders
+    flow = torch.randn(3, 7, 6, 4, 4, 2, dtype=torch.float64)
+    coords = torch.rand(3, 7, 6, 2, dtype=torch.float64)
+    valid = torch.rand(3, 7, 6) > 0.2
+    flow[~valid] = float("nan")
+    visible = ~mae.sample_mask(valid, torch.Generator().manual_seed(1))
+    assert dae.TokenPacking.of(valid & visible) is not None  # this case packs
+
+    def run():
+        out = mae.encoder(flow, coords, valid, visible=visible)
+        loss = out.mat.square().sum() + out.tokens.square().sum()
+        return out, torch.autograd.grad(loss, list(mae.encoder.parameters()))
+
+    packed, packed_grads = run()
+    monkeypatch.setattr(dae.TokenPacking, "of", staticmethod(lambda ok: None))
+    plain, plain_grads = run()
+    assert torch.isfinite(packed.tokens).all()
+    assert (packed.tokens[~(valid & visible)] == 0).all()
+    torch.testing.assert_close(packed.mat, plain.mat, atol=1e-10, rtol=1e-10)
+    torch.testing.assert_close(packed.tokens, plain.tokens, atol=1e-10, rtol=1e-10)
+    for got, want in zip(packed_grads, plain_grads, strict=True):
+        torch.testing.assert_close(got, want, atol=1e-9, rtol=1e-9)
 
 
 @pytest.mark.parametrize("action_dim", [3, 0])
