@@ -11,18 +11,21 @@ from drp_models.config import ImageConfig
 from drp_models.runtime.device import compute_dtype
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+# Table 5 "Image preprocess": x / PIXEL_SCALE - PIXEL_SHIFT maps uint8 [0, 255] to [-0.5, 0.5]
+PIXEL_SCALE, PIXEL_SHIFT = 255.0, 0.5
 
 
 def preprocess(pixels: Tensor) -> Tensor:
     """Table 5 "Image preprocess": linearly rescale uint8 [0, 255] to float [-0.5, 0.5]."""
     if pixels.dtype != torch.uint8:
         raise ValueError(f"preprocess expects uint8 pixels, got {pixels.dtype}")
-    return pixels.float().div_(255.0).sub_(0.5)  # in place: no new tensor per operation
+    return pixels.float().div_(PIXEL_SCALE).sub_(PIXEL_SHIFT)  # in place: one new tensor
 
 
 def postprocess(image: Tensor) -> Tensor:
     """Inverse of :func:`preprocess` for display: float [-0.5, 0.5] -> uint8 [0, 255] (clipped)."""
-    return ((image.detach().float() + 0.5).clamp(0.0, 1.0) * 255.0).round().to(torch.uint8)
+    image = (image.detach().float() + PIXEL_SHIFT).clamp(0.0, 1.0)
+    return (image * PIXEL_SCALE).round().to(torch.uint8)
 
 
 def _as_float_image(pixels: Tensor) -> Tensor:
@@ -108,8 +111,8 @@ class ConvEncoder(nn.Module):
             # map without a float32 copy of the frames (0..255 are exact in bf16 and fp16)
             dtype = compute_dtype(x.device, first.weight.dtype)
             x = x.to(dtype, memory_format=torch.channels_last)
-            weight = first.weight / 255.0
-            bias = first.bias - 0.5 * first.weight.sum((1, 2, 3))
+            weight = first.weight / PIXEL_SCALE
+            bias = first.bias - PIXEL_SHIFT * first.weight.sum((1, 2, 3))
             x = nn.functional.conv2d(x, weight, bias, first.stride)
         else:
             x = first(x.float().contiguous(memory_format=torch.channels_last))
