@@ -86,11 +86,11 @@ def worker(args: argparse.Namespace) -> dict:
 
         from drp_models.pretrain import PretrainConfig
 
-    overrides = {}
-    for pair in args.set or []:
-        key, value = pair.split("=", 1)
-        overrides[key] = type(getattr(PretrainConfig(), key))(value)
-    cfg = PretrainConfig(**overrides)  # this tree's defaults (+ --set)
+    cfg = PretrainConfig()  # this tree's defaults (+ --set, read by the fields' types)
+    if args.set:
+        from drp_models.overrides import override, parse_assignments
+
+        cfg = override(cfg, parse_assignments(args.set))
     device = torch.device(args.device) if args.device else default_device()
     torch.manual_seed(0)
     model_cfg = get_preset(args.preset)

@@ -6,15 +6,37 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+# On CPU, keys up to this many are attended by plain products and a softmax: at the models'
+# short axes (a frame's 17 tokens, a clip's 25-32 frames, 4 x 4 context tokens) the flash
+# kernel's fixed costs outweigh its work, and products + softmax take 0.6-0.9x its time with
+# the backward pass; at 56 keys and more it is the faster one (docs/speed.md).
+CPU_WRITTEN_OUT_MAX_KEYS = 32
+
 
 def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None) -> Tensor:
     """softmax(q k^T / sqrt(d)) v over [..., L, d] inputs; ``mask`` bool, True where a query
-    may read a key (broadcastable to [..., Lq, Lk]).
+    may read a key (broadcastable to [..., Lq, Lk]; every row must allow a key).
 
     On CPU under bf16 autocast the attention itself runs in float32 (the result is cast back):
     the CPU flash kernel's bf16 backward is about ten times slower than its float32 one."""
-    if q.device.type == "cpu" and q.dtype == torch.bfloat16:
-        with torch.autocast("cpu", enabled=False):
-            out = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask)
-        return out.to(q.dtype)
-    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    if q.device.type != "cpu":
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    dtype = q.dtype
+    with torch.autocast("cpu", enabled=False):
+        if dtype == torch.bfloat16:
+            q, k, v = q.float(), k.float(), v.float()
+        if k.shape[-2] <= CPU_WRITTEN_OUT_MAX_KEYS:
+            out = _written_out(q, k, v, mask)
+        else:
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    return out.to(dtype)
+
+
+def _written_out(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None) -> Tensor:
+    """The same function as ``F.scaled_dot_product_attention`` by products and a softmax."""
+    scores = torch.matmul(q * q.shape[-1] ** -0.5, k.transpose(-1, -2))
+    if mask is not None:  # an additive -inf bias, not broadcast over the heads: its gradient
+        # is the scores' own (a masked fill would be masked again in the backward pass)
+        bias = torch.zeros(mask.shape, dtype=scores.dtype, device=scores.device)
+        scores = scores + bias.masked_fill_(~mask, float("-inf"))
+    return torch.matmul(scores.softmax(-1), v)

@@ -174,6 +174,14 @@ class ConvDecoder(nn.Module):
         x = x @ first.weight.reshape(x.shape[-1], cout * k * k)
         x = (x.reshape(-1, cout, k, k) + first.bias[:, None, None])
         x = x.contiguous(memory_format=torch.channels_last)  # faster transposed convs on CPU
-        x = self.net[1:](x).permute(0, 2, 3, 1)
+        x = self.net[1](x)
+        if x.device.type == "cpu" and x.dtype == torch.bfloat16:
+            # the second transposed conv (5 x 5 input) in float32: the CPU kernel's bf16 form
+            # takes about twice as long with its backward at this shape (the others gain)
+            with torch.autocast("cpu", enabled=False):
+                x = self.net[2](x.float())
+        else:
+            x = self.net[2](x)
+        x = self.net[3:](x).permute(0, 2, 3, 1)
         s, c = self.cfg.image_size, self.cfg.channels
         return x.reshape(*lead, s, s, c)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from drp_models import dae
-from drp_models.attention import attend
+from drp_models.attention import CPU_WRITTEN_OUT_MAX_KEYS, attend
 from drp_models.config import DAEConfig, ImageConfig, RSSMConfig
 from drp_models.context import ContextDecoder, ContextEncoder, CrossAttention
 from drp_models.latent_dynamics import sample_frames, select_frames
@@ -24,6 +24,26 @@ def test_conv_decoder_first_layer_as_a_matrix_product():
     plain = dec.net(dec.linear(feat.reshape(15, 40)).reshape(15, 128, 1, 1))
     torch.testing.assert_close(dec(feat), plain.permute(0, 2, 3, 1).reshape(3, 5, 64, 64, 3),
                                atol=1e-5, rtol=0)
+
+
+def test_conv_decoder_under_cpu_bf16_autocast_follows_its_float32_function():
+    """Under CPU bf16 autocast the decoder mixes precisions (its second layer in float32):
+    output and gradients within bf16 rounding of the float32 decoder's."""
+    torch.manual_seed(0)
+    dec = ConvDecoder(40, ImageConfig(cnn_depth=4))
+    feat = torch.randn(2, 3, 40)
+    grad = torch.randn(2, 3, 64, 64, 3)
+
+    def run(bf16):
+        dec.zero_grad()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = dec(feat)
+        out.float().backward(grad)
+        return out.float(), dec.net[2].weight.grad.clone(), dec.linear.weight.grad.clone()
+
+    for got, want in zip(run(True), run(False), strict=True):
+        scale = want.abs().max()
+        torch.testing.assert_close(got / scale, want / scale, atol=3e-2, rtol=0)
 
 
 @pytest.mark.parametrize("uint8", [True, False])
@@ -153,6 +173,31 @@ def test_attention_under_cpu_bf16_autocast_matches_float32_and_returns_bf16():
     torch.testing.assert_close(out.float(), reference, atol=3e-2, rtol=3e-2)
     torch.testing.assert_close(grad_bf16, grad_q, atol=5e-2, rtol=5e-2)
     torch.testing.assert_close(attend(q, k, v, mask), reference)
+
+
+@pytest.mark.parametrize("keys", [1, 9, CPU_WRITTEN_OUT_MAX_KEYS, 40])
+@pytest.mark.parametrize("masked", [True, False])
+def test_attention_on_cpu_is_scaled_dot_product_attention_with_its_gradients(keys, masked):
+    """Short key axes take written-out products and a softmax on CPU, long ones the library
+    kernel: the same outputs and gradients as scaled_dot_product_attention either way."""
+    torch.manual_seed(0)
+    q = torch.randn(3, 2, 6, 8, dtype=torch.float64, requires_grad=True)
+    k, v = (torch.randn(3, 2, keys, 8, dtype=torch.float64, requires_grad=True)
+            for _ in range(2))
+    mask = None
+    if masked:
+        mask = torch.rand(3, 1, 6, keys) > 0.4
+        mask[..., 0] = True  # every row reads a key
+    weights = torch.randn(3, 2, 6, 8, dtype=torch.float64)
+
+    def run(fn):
+        out = fn(q, k, v, mask)
+        return (out, *torch.autograd.grad((out * weights).sum(), (q, k, v)))
+
+    sdpa = torch.nn.functional.scaled_dot_product_attention
+    reference = run(lambda *a: sdpa(a[0], a[1], a[2], attn_mask=a[3]))
+    for got, want in zip(run(attend), reference, strict=True):
+        torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-10)
 
 
 @pytest.mark.parametrize("ablation", [{}, {"use_intra": False}, {"use_inter": False}])
