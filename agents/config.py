@@ -133,6 +133,9 @@ class FinetuneConfig:
     # float32; docs/speed.md has its speed and learning checks).
     cpu_bf16_world_model: bool = True
     fused_adam: bool = True  # PyTorch's fused Adam kernel where available (same update rule)
+    # On CPU, keep freed memory for reuse (glibc: no mmap for large blocks, no heap trimming;
+    # drp_models.runtime.allocator): the update's temporaries are not page-faulted in anew.
+    keep_freed_memory: bool = True
     memory_check: bool = True  # refuse a run whose update cannot fit (agents/memory.py)
 
     # --- update cost (docs/costs.md) ------------------------------------------------------------

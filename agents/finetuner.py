@@ -53,6 +53,7 @@ from agents.run_checks import check_env, token_spec_for
 from agents.run_setup import start_run
 from agents.variants import Variant
 from agents.world_model import WorldModel
+from drp_models.runtime.allocator import keep_freed_memory
 from drp_models.runtime.device import default_device
 from drp_models.runtime.stop_signals import stop_on_signals, stop_requested
 
@@ -83,6 +84,8 @@ class Finetuner:
         self.seed, self.num_envs = int(seed), int(num_envs)
         self.logdir = Path(logdir) if logdir is not None else None
         self.device = torch.device(device) if device is not None else default_device()
+        if config.keep_freed_memory and self.device.type == "cpu":
+            keep_freed_memory()
         self.pretrained_source = pretrained_source
         # the env extracts the tokens the DAE was trained on
         self.token_spec = token_spec_for(config, pretrained_model)

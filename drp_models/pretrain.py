@@ -44,6 +44,7 @@ from drp_models.pretrain_config import (
 )
 from drp_models.pretrain_report import model_card, plot_losses
 from drp_models.pretrained import config_differences, save_pretrained
+from drp_models.runtime.allocator import keep_freed_memory
 from drp_models.runtime.checkpoint import (
     capture_rng_state,
     checkpoint_path,
@@ -170,6 +171,8 @@ def _pretrain(cfg: PretrainConfig, logdir: Path) -> Path:
     _refuse_other_runs(logdir)
     ctx = init_distributed()
     device = pick_device(cfg.device, ctx)
+    if cfg.keep_freed_memory and device.type == "cpu":
+        keep_freed_memory()
     if cfg.batch_size % ctx.world_size:
         raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the "
                          f"{ctx.world_size} DDP processes")

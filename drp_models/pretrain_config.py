@@ -28,7 +28,7 @@ from drp_models.runtime.device import autocast
 # PretrainConfig fields a resumed run takes from the new arguments (how long it runs, how often it
 # logs and saves, where it runs); any other difference from the stored run is an error.
 APPLIED_ON_RESUME = ("steps", "log_every", "save_every", "keep_checkpoints", "progress",
-                     "device", "amp", "cpu_bf16")
+                     "device", "amp", "cpu_bf16", "keep_freed_memory")
 SCHEDULES = ("sequential", "joint", "deconstruct")
 # decode_fraction when none is given: the small preset decodes a quarter of each clip's frames
 # for L_dyn's image term, as its fine-tuning does (docs/speed.md has the learning check); the
@@ -73,6 +73,9 @@ class PretrainConfig:
             decoded: 1.0 is the paper's loss, below 1 an unbiased estimate at that fraction of
             the decoder's cost. None: the preset's (0.25 for small, 1.0 for paper).
         fused_adam: PyTorch's fused Adam kernel where available (the same update rule).
+        keep_freed_memory: on CPU, keep freed memory for reuse (glibc: no mmap for large
+            blocks, no heap trimming; drp_models.runtime.allocator), so that a step's
+            temporaries are not page-faulted in anew.
         progress: a tqdm progress bar (rank 0).
     """
 
@@ -97,6 +100,7 @@ class PretrainConfig:
     device: str | None = None
     decode_fraction: float | None = None
     fused_adam: bool = True
+    keep_freed_memory: bool = True
     progress: bool = True
 
     def __post_init__(self) -> None:
