@@ -7,9 +7,9 @@ import torch.nn.functional as F
 from torch import Tensor
 
 # On CPU, keys up to this many are attended by plain products and a softmax: at the models'
-# short axes (a frame's 17 tokens, a clip's 25-32 frames, 4 x 4 context tokens) the flash
-# kernel's fixed costs outweigh its work, and products + softmax take 0.6-0.9x its time with
-# the backward pass; at 56 keys and more it is the faster one (docs/speed.md).
+# short axes (a frame's 9-17 tokens, a clip's 25-32 frames, 16 context tokens) the flash
+# kernel's fixed costs outweigh its work (the pre-training Deconstruct step, all short axes,
+# 1.38x faster this way); at 56 keys and more the flash kernel is kept (docs/speed.md).
 CPU_WRITTEN_OUT_MAX_KEYS = 32
 
 
