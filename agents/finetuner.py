@@ -84,8 +84,8 @@ class Finetuner:
         self.seed, self.num_envs = int(seed), int(num_envs)
         self.logdir = Path(logdir) if logdir is not None else None
         self.device = torch.device(device) if device is not None else default_device()
-        if config.keep_freed_memory and self.device.type == "cpu":
-            keep_freed_memory()
+        if config.keep_freed_memory:
+            keep_freed_memory(self.device)
         self.pretrained_source = pretrained_source
         # the env extracts the tokens the DAE was trained on
         self.token_spec = token_spec_for(config, pretrained_model)

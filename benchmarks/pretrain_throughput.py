@@ -92,10 +92,10 @@ def worker(args: argparse.Namespace) -> dict:
 
         cfg = override(cfg, parse_assignments(args.set))
     device = torch.device(args.device) if args.device else default_device()
-    if getattr(cfg, "keep_freed_memory", False) and device.type == "cpu":  # as drp pretrain
+    if getattr(cfg, "keep_freed_memory", False):  # as drp pretrain does
         from drp_models.runtime.allocator import keep_freed_memory
 
-        keep_freed_memory()
+        keep_freed_memory(device)
     torch.manual_seed(0)
     model_cfg = get_preset(args.preset)
     model = DRPModel(model_cfg).to(device).train()

@@ -6,6 +6,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from drp_models.runtime.device import no_autocast
+
 # On CPU, keys up to this many are attended by plain products and a softmax: at the models'
 # short axes (a frame's 9-17 tokens, a clip's 25-32 frames, 16 context tokens) the flash
 # kernel's fixed costs outweigh its work (the pre-training Deconstruct step, all short axes,
@@ -22,7 +24,7 @@ def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None) -> Tenso
     if q.device.type != "cpu":
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
     dtype = q.dtype
-    with torch.autocast("cpu", enabled=False):
+    with no_autocast(q.device):
         if dtype == torch.bfloat16:
             q, k, v = q.float(), k.float(), v.float()
         if k.shape[-2] <= CPU_WRITTEN_OUT_MAX_KEYS:

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from drp_models.config import ImageConfig
-from drp_models.runtime.device import compute_dtype
+from drp_models.runtime.device import compute_dtype, no_autocast
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 # Table 5 "Image preprocess": x / PIXEL_SCALE - PIXEL_SHIFT maps uint8 [0, 255] to [-0.5, 0.5]
@@ -178,7 +178,7 @@ class ConvDecoder(nn.Module):
         if x.device.type == "cpu" and x.dtype == torch.bfloat16:
             # the second transposed conv (5 x 5 input) in float32: the CPU kernel's bf16 form
             # takes about twice as long with its backward at this shape (the others gain)
-            with torch.autocast("cpu", enabled=False):
+            with no_autocast(x.device):
                 x = self.net[2](x.float())
         else:
             x = self.net[2](x)

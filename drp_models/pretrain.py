@@ -171,8 +171,8 @@ def _pretrain(cfg: PretrainConfig, logdir: Path) -> Path:
     _refuse_other_runs(logdir)
     ctx = init_distributed()
     device = pick_device(cfg.device, ctx)
-    if cfg.keep_freed_memory and device.type == "cpu":
-        keep_freed_memory()
+    if cfg.keep_freed_memory:
+        keep_freed_memory(device)
     if cfg.batch_size % ctx.world_size:
         raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the "
                          f"{ctx.world_size} DDP processes")

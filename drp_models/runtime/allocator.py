@@ -15,6 +15,8 @@ import ctypes
 import ctypes.util
 import sys
 
+import torch
+
 # mallopt(3) parameters
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
@@ -22,12 +24,15 @@ _M_MMAP_MAX = -4
 _applied = False
 
 
-def keep_freed_memory() -> bool:
-    """Keep freed memory in this process for later allocations: no ``mmap`` for large blocks,
-    no trimming of the heap (glibc's ``mallopt``; the same as ``MALLOC_MMAP_MAX_=0
-    MALLOC_TRIM_THRESHOLD_=-1``). Process-wide and not undone. Returns whether it applies: False
-    on other C libraries (macOS, musl), where nothing is changed."""
+def keep_freed_memory(device: torch.device | str = "cpu") -> bool:
+    """For a run on ``device``: on CPU, keep freed memory in this process for later
+    allocations: no ``mmap`` for large blocks, no trimming of the heap (glibc's ``mallopt``; the
+    same as ``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=-1``). Process-wide and not undone.
+    Returns whether it applies: False for another device (its tensors do not live in this heap)
+    and on other C libraries (macOS, musl), where nothing is changed."""
     global _applied
+    if torch.device(device).type != "cpu":
+        return False
     if _applied:
         return True
     if not sys.platform.startswith("linux"):
