@@ -175,7 +175,7 @@ class ConvDecoder(nn.Module):
         x = (x.reshape(-1, cout, k, k) + first.bias[:, None, None])
         x = x.contiguous(memory_format=torch.channels_last)  # faster transposed convs on CPU
         x = self.net[1](x)
-        if x.device.type == "cpu" and x.dtype == torch.bfloat16:
+        if x.device.type == "cpu" and compute_dtype(x.device, x.dtype) == torch.bfloat16:
             # the second transposed conv (5 x 5 input) in float32: the CPU kernel's bf16 form
             # takes about twice as long with its backward at this shape (the others gain)
             with no_autocast(x.device):

@@ -34,6 +34,9 @@ def test_conv_decoder_under_cpu_bf16_autocast_follows_its_float32_function():
     feat = torch.randn(2, 3, 40)
     grad = torch.randn(2, 3, 64, 64, 3)
 
+    seen = []
+    dec.net[2].register_forward_hook(lambda mod, args, out: seen.append(out.dtype))
+
     def run(bf16):
         dec.zero_grad()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
@@ -41,9 +44,11 @@ def test_conv_decoder_under_cpu_bf16_autocast_follows_its_float32_function():
         out.float().backward(grad)
         return out.float(), dec.net[2].weight.grad.clone(), dec.linear.weight.grad.clone()
 
-    for got, want in zip(run(True), run(False), strict=True):
+    mixed = run(True)
+    assert seen == [torch.float32]  # the second layer left autocast
+    for got, want in zip(mixed, run(False), strict=True):
         scale = want.abs().max()
-        torch.testing.assert_close(got / scale, want / scale, atol=3e-2, rtol=0)
+        torch.testing.assert_close(got / scale, want / scale, atol=1.5e-2, rtol=0)
 
 
 @pytest.mark.parametrize("uint8", [True, False])
