@@ -13,6 +13,10 @@ from drp_models.runtime.device import no_autocast
 # kernel's fixed costs outweigh its work (the pre-training Deconstruct step, all short axes,
 # 1.38x faster this way); at 56 keys and more the flash kernel is kept (docs/speed.md).
 CPU_WRITTEN_OUT_MAX_KEYS = 32
+# Below this many keys torch's CPU softmax takes a scalar path, about four times slower (with
+# its backward) than the few vectorised operations of :class:`ShortRowSoftmax`; from 16 on
+# (one AVX-512 vector of float32) the library softmax is faster (docs/speed.md).
+CPU_SHORT_ROW_KEYS = 16
 
 
 def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None) -> Tensor:
@@ -41,4 +45,24 @@ def _written_out(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None) -> Tensor
         # is the scores' own (a masked fill would be masked again in the backward pass)
         bias = torch.zeros(mask.shape, dtype=scores.dtype, device=scores.device)
         scores = scores + bias.masked_fill_(~mask, float("-inf"))
+    if scores.shape[-1] < CPU_SHORT_ROW_KEYS:
+        return torch.matmul(ShortRowSoftmax.apply(scores), v)
     return torch.matmul(scores.softmax(-1), v)
+
+
+class ShortRowSoftmax(torch.autograd.Function):
+    """softmax over the last axis, and its backward y * (g - sum(g * y)), by a handful of
+    whole-tensor operations: for rows shorter than :data:`CPU_SHORT_ROW_KEYS`."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:  # type: ignore[override]
+        e = (x - x.amax(-1, keepdim=True)).exp_()
+        y = e.div_(e.sum(-1, keepdim=True))
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:  # type: ignore[override]
+        (y,) = ctx.saved_tensors
+        gy = grad * y
+        return gy.sub_(y * gy.sum(-1, keepdim=True))

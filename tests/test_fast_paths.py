@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from drp_models import dae
-from drp_models.attention import CPU_WRITTEN_OUT_MAX_KEYS, attend
+from drp_models.attention import CPU_SHORT_ROW_KEYS, CPU_WRITTEN_OUT_MAX_KEYS, attend
 from drp_models.config import DAEConfig, ImageConfig, RSSMConfig
 from drp_models.context import ContextDecoder, ContextEncoder, CrossAttention
 from drp_models.latent_dynamics import sample_frames, select_frames
@@ -180,7 +180,7 @@ def test_attention_under_cpu_bf16_autocast_matches_float32_and_returns_bf16():
     torch.testing.assert_close(attend(q, k, v, mask), reference)
 
 
-@pytest.mark.parametrize("keys", [1, 9, CPU_WRITTEN_OUT_MAX_KEYS, 40])
+@pytest.mark.parametrize("keys", [1, 9, CPU_SHORT_ROW_KEYS, CPU_WRITTEN_OUT_MAX_KEYS, 40])
 @pytest.mark.parametrize("masked", [True, False])
 def test_attention_on_cpu_is_scaled_dot_product_attention_with_its_gradients(keys, masked):
     """Short key axes take written-out products and a softmax on CPU, long ones the library
