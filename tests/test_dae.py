@@ -160,6 +160,34 @@ def test_mae_loss_hand_case():
         mae_loss(pred, target, torch.ones(2, 3, dtype=torch.bool))
 
 
+def test_mae_loss_gradients_match_the_squared_error_formula_in_each_dtype():
+    """The fused sum of Eq. 5: value and gradients of both inputs as the plain formula in
+    float64; a bf16 prediction against float32 targets is scored in float32 and its gradient
+    comes back in bf16."""
+    torch.manual_seed(0)
+    pred = torch.randn(7, 4, 4, 2, dtype=torch.float64, requires_grad=True)
+    target = torch.randn(7, 4, 4, 2, dtype=torch.float64, requires_grad=True)
+    weight = torch.rand((), dtype=torch.float64) + 0.5
+    loss = mae_loss(pred, target)
+    got = torch.autograd.grad(weight * loss, (pred, target))
+    reference = (pred - target).square().sum() / 7
+    want = torch.autograd.grad(weight * reference, (pred, target))
+    torch.testing.assert_close(loss, reference, atol=1e-12, rtol=1e-12)
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w, atol=1e-12, rtol=1e-12)
+    low = pred.detach().to(torch.bfloat16).requires_grad_()
+    loss = mae_loss(low, target.detach().float())
+    assert loss.dtype == torch.float32
+    exact = (low.detach().double() - target.detach()).square().sum() / 7  # bf16 values exact
+    torch.testing.assert_close(loss.double(), exact, atol=1e-5, rtol=1e-6)
+    (grad,) = torch.autograd.grad(loss, low)
+    assert grad.dtype == torch.bfloat16
+    empty = torch.zeros(0, 4, 4, 2, requires_grad=True)
+    loss = mae_loss(empty, torch.zeros(0, 4, 4, 2))
+    loss.backward()
+    assert loss.item() == 0.0 and empty.grad.shape == empty.shape
+
+
 def test_mae_loss_ignores_invalid_patches():
     torch.manual_seed(0)
     mae = MotionMAE(SMALL)
