@@ -99,12 +99,20 @@ class TokenPacking:
     ok: bool [B, T, V], the packed slots that hold a token (V = the most tokens any frame
     keeps; the rest are padding); full_ok: bool [B, T, K], the tokens that take part; rows:
     long [B * T * V], the row of [B * T * K] each packed slot reads; source: long [B * T * K],
-    the packed row each token reads back (B * T * V, a zero row, for those taking no part)."""
+    the packed row each token reads back (B * T * V, a zero row, for those taking no part).
+
+    For the inter-frame attention, over the blocks' rows [B, T, 1 + V] ([MAT] first):
+    tracks: long [B * (1 + K) * T], the row each slot of each keypoint's track (and [MAT]'s)
+    reads, in track order (b, slot, t); a token taking no part reads its frame's [MAT] row,
+    finite values that are never a key and whose outputs are dropped. untracks: long
+    [B * T * (1 + V)], the track row each of the blocks' rows reads back."""
 
     ok: Tensor
     full_ok: Tensor
     rows: Tensor
     source: Tensor
+    tracks: Tensor
+    untracks: Tensor
 
     @staticmethod
     def of(ok: Tensor) -> TokenPacking | None:
@@ -120,7 +128,15 @@ class TokenPacking:
         rows = (frame * k + index).reshape(-1)
         slot = order.argsort(-1)  # each keypoint's place in the order: < keep if it takes part
         source = torch.where(ok, frame * keep + slot, b * t * keep).reshape(-1)
-        return TokenPacking(ok.gather(-1, index), ok, rows, source)
+        # the inter-frame attention's tracks: the blocks' row of ([MAT], token) in each frame
+        mat_row = frame * (keep + 1)  # [B, T, 1]
+        token_row = torch.where(ok, mat_row + 1 + slot, mat_row)  # [B, T, K]
+        tracks = torch.cat([mat_row, token_row], 2).permute(0, 2, 1).reshape(-1)
+        track = torch.arange(b, device=ok.device).reshape(b, 1, 1) * (k + 1)  # the clip's 0
+        step = torch.arange(t, device=ok.device).reshape(1, t, 1)
+        untracks = torch.cat([track.expand(b, t, 1), track + 1 + index], 2) * t + step
+        return TokenPacking(ok.gather(-1, index), ok, rows, source, tracks,
+                            untracks.reshape(-1))
 
     def pack(self, x: Tensor) -> Tensor:
         """x [B, T, K, *rest] -> [B, T, V, *rest]."""
@@ -179,28 +195,30 @@ class DualAttentionBlock(nn.Module):
         if self.use_inter:
             x = self.norm_inter(z)
             q, kv = self.inter.q(x), self.inter.kv(x)
-            if packing is not None and not mat_only:  # each keypoint's track, all K slots
-                q, kv = _unpack_tokens(packing, q), _unpack_tokens(packing, kv)
+            tracked = packing is not None and not mat_only  # each keypoint's track, K slots
+            if tracked:
                 key_ok = torch.cat([key_ok[:, :, :1], packing.full_ok], 2)
-                n = q.shape[2]
+                n = key_ok.shape[2]
             if time_ok is None:
                 time_ok = torch.ones(t, t, dtype=torch.bool, device=z.device).tril()[None]
             when = time_ok.expand(b, t, t)[:, None].expand(-1, n, -1, -1).reshape(b * n, 1, t, t)
             keys = key_ok.permute(0, 2, 1).reshape(b * n, 1, 1, t)
             eye = torch.eye(t, dtype=torch.bool, device=z.device)
             allowed = (when & keys) | eye  # Eq. 16 causal mask; self always allowed
-            q = q.permute(0, 2, 1, 3).reshape(b * n, t, d)
-            kv = kv.permute(0, 2, 1, 3).reshape(b * n, t, 2 * d)
-            y = self.inter.mix(q, kv, allowed).reshape(b, n, t, d).permute(0, 2, 1, 3)
-            if packing is not None and not mat_only:
-                y = torch.cat([y[:, :, :1], packing.pack(y[:, :, 1:])], 2)
+            if tracked:  # gathered straight into track order, [B * (1 + K), T, c]
+                q = q.reshape(-1, d).index_select(0, packing.tracks).reshape(b * n, t, d)
+                kv = kv.reshape(-1, 2 * d).index_select(0, packing.tracks)
+                kv = kv.reshape(b * n, t, 2 * d)
+            else:
+                q = q.permute(0, 2, 1, 3).reshape(b * n, t, d)
+                kv = kv.permute(0, 2, 1, 3).reshape(b * n, t, 2 * d)
+            y = self.inter.mix(q, kv, allowed)
+            if tracked:
+                y = y.reshape(-1, d).index_select(0, packing.untracks).reshape(z.shape)
+            else:
+                y = y.reshape(b, n, t, d).permute(0, 2, 1, 3)
             z = z + self.inter.out(y)  # Eq. 18
         return z + self.mlp(self.norm_mlp(z))  # Eq. 19
-
-
-def _unpack_tokens(packing: TokenPacking, x: Tensor) -> Tensor:
-    """[B, T, 1 + V, c] ([MAT], packed tokens) -> [B, T, 1 + K, c]."""
-    return torch.cat([x[:, :, :1], packing.unpack(x[:, :, 1:])], 2)
 
 
 def clip_time(cfg: DAEConfig, batch: int, steps: int, positions: Tensor | None,
