@@ -101,17 +101,24 @@ class TokenPacking:
     long [B * T * V], the row of [B * T * K] each packed slot reads; source: long [B * T * K],
     the packed row each token reads back (B * T * V, a zero row, for those taking no part).
 
-    For the inter-frame attention, over the blocks' rows [B, T, 1 + V] ([MAT] first):
-    tracks: long [B * (1 + K) * T], the row each slot of each keypoint's track (and [MAT]'s)
-    reads, in track order (b, slot, t); a token taking no part reads its frame's [MAT] row,
-    finite values that are never a key and whose outputs are dropped. untracks: long
-    [B * T * (1 + V)], the track row each of the blocks' rows reads back."""
+    For the inter-frame attention, which follows each keypoint across the frames where it
+    takes part (its track; [MAT]'s track is every frame), over the blocks' rows [B, T, 1 + V]
+    ([MAT] first): track_rows: long [B * K * L], the row each place of each keypoint's track
+    reads, its frames in time order (L = the longest track; a place past a track's end reads
+    a [MAT] row: finite values that are never a key and whose outputs are dropped);
+    track_ok: bool [B * K, L], the places that hold a token; track_time: long [B * K, L],
+    their frames; track_clip: long [B * K], their clip; untracks: long [B * T * (1 + V)],
+    the row of ([MAT]'s tracks [B * T], the keypoints' tracks [B * K * L]) each of the
+    blocks' rows reads back."""
 
     ok: Tensor
     full_ok: Tensor
     rows: Tensor
     source: Tensor
-    tracks: Tensor
+    track_rows: Tensor
+    track_ok: Tensor
+    track_time: Tensor
+    track_clip: Tensor
     untracks: Tensor
 
     @staticmethod
@@ -128,15 +135,25 @@ class TokenPacking:
         rows = (frame * k + index).reshape(-1)
         slot = order.argsort(-1)  # each keypoint's place in the order: < keep if it takes part
         source = torch.where(ok, frame * keep + slot, b * t * keep).reshape(-1)
-        # the inter-frame attention's tracks: the blocks' row of ([MAT], token) in each frame
-        mat_row = frame * (keep + 1)  # [B, T, 1]
-        token_row = torch.where(ok, mat_row + 1 + slot, mat_row)  # [B, T, K]
-        tracks = torch.cat([mat_row, token_row], 2).permute(0, 2, 1).reshape(-1)
-        track = torch.arange(b, device=ok.device).reshape(b, 1, 1) * (k + 1)  # the clip's 0
-        step = torch.arange(t, device=ok.device).reshape(1, t, 1)
-        untracks = torch.cat([track.expand(b, t, 1), track + 1 + index], 2) * t + step
-        return TokenPacking(ok.gather(-1, index), ok, rows, source, tracks,
-                            untracks.reshape(-1))
+        # each keypoint's track: the frames where it takes part, in time order
+        when = (~ok).to(torch.uint8).argsort(dim=1, stable=True)  # [B, T, K], its frames first
+        length = max(int(ok.sum(1).max()) if ok.numel() else 0, 1)
+        track_time = when[:, :length]  # [B, L, K]
+        track_ok = ok.gather(1, track_time)
+        token_row = torch.where(ok, frame * (keep + 1) + 1 + slot, frame * (keep + 1))
+        track_rows = token_row.gather(1, track_time)  # [B, L, K]: the blocks' rows
+        place = when.argsort(1)  # each token's place in its track: < length if it takes part
+        clip = torch.arange(b, device=ok.device).reshape(b, 1, 1)
+        packed_ok = ok.gather(-1, index)
+        track_of = (clip * k + index) * length + place.gather(2, index)  # [B, T, V]
+        # [MAT]'s tracks first; a padding slot reads its frame's [MAT] (dropped later)
+        untracks = torch.cat([frame, torch.where(packed_ok, b * t + track_of, frame)], 2)
+        return TokenPacking(
+            packed_ok, ok, rows, source,
+            track_rows.permute(0, 2, 1).reshape(-1),
+            track_ok.permute(0, 2, 1).reshape(b * k, length),
+            track_time.permute(0, 2, 1).reshape(b * k, length),
+            clip.expand(b, k, 1).reshape(-1), untracks.reshape(-1))
 
     def pack(self, x: Tensor) -> Tensor:
         """x [B, T, K, *rest] -> [B, T, V, *rest]."""
@@ -195,30 +212,43 @@ class DualAttentionBlock(nn.Module):
         if self.use_inter:
             x = self.norm_inter(z)
             q, kv = self.inter.q(x), self.inter.kv(x)
-            tracked = packing is not None and not mat_only  # each keypoint's track, K slots
-            if tracked:
-                key_ok = torch.cat([key_ok[:, :, :1], packing.full_ok], 2)
-                n = key_ok.shape[2]
             if time_ok is None:
                 time_ok = torch.ones(t, t, dtype=torch.bool, device=z.device).tril()[None]
-            when = time_ok.expand(b, t, t)[:, None].expand(-1, n, -1, -1).reshape(b * n, 1, t, t)
-            keys = key_ok.permute(0, 2, 1).reshape(b * n, 1, 1, t)
-            eye = torch.eye(t, dtype=torch.bool, device=z.device)
-            allowed = (when & keys) | eye  # Eq. 16 causal mask; self always allowed
-            if tracked:  # gathered straight into track order, [B * (1 + K), T, c]
-                q = q.reshape(-1, d).index_select(0, packing.tracks).reshape(b * n, t, d)
-                kv = kv.reshape(-1, 2 * d).index_select(0, packing.tracks)
-                kv = kv.reshape(b * n, t, 2 * d)
+            if packing is not None and not mat_only:  # on the tracks of the tokens taking part
+                y = self._inter_on_tracks(q, kv, time_ok, packing)
             else:
+                when = time_ok.expand(b, t, t)[:, None].expand(-1, n, -1, -1)
+                keys = key_ok.permute(0, 2, 1).reshape(b * n, 1, 1, t)
+                eye = torch.eye(t, dtype=torch.bool, device=z.device)
+                allowed = (when.reshape(b * n, 1, t, t) & keys) | eye  # Eq. 16 causal mask;
+                # self always allowed
                 q = q.permute(0, 2, 1, 3).reshape(b * n, t, d)
                 kv = kv.permute(0, 2, 1, 3).reshape(b * n, t, 2 * d)
-            y = self.inter.mix(q, kv, allowed)
-            if tracked:
-                y = y.reshape(-1, d).index_select(0, packing.untracks).reshape(z.shape)
-            else:
-                y = y.reshape(b, n, t, d).permute(0, 2, 1, 3)
+                y = self.inter.mix(q, kv, allowed).reshape(b, n, t, d).permute(0, 2, 1, 3)
             z = z + self.inter.out(y)  # Eq. 18
         return z + self.mlp(self.norm_mlp(z))  # Eq. 19
+
+
+    def _inter_on_tracks(self, q: Tensor, kv: Tensor, time_ok: Tensor,
+                         packing: TokenPacking) -> Tensor:
+        """Eq. 15-16 over the packed rows q [B, T, 1 + V, d], kv [..., 2d]: [MAT] over every
+        frame, each keypoint over the frames where it takes part (the same numbers as over
+        all T frames, whose other keys are masked); returns [B, T, 1 + V, d]."""
+        b, t, n, d = q.shape
+        eye = torch.eye(t, dtype=torch.bool, device=q.device)
+        clip_ok = time_ok.expand(b, t, t)
+        mat = self.inter.mix(q[:, :, 0], kv[:, :, 0], (clip_ok | eye)[:, None])  # [B, T, d]
+        places = packing.track_ok.shape[1]
+        rows = packing.track_rows
+        kq = q.reshape(-1, d).index_select(0, rows).reshape(-1, places, d)
+        kkv = kv.reshape(-1, 2 * d).index_select(0, rows).reshape(-1, places, 2 * d)
+        at = packing.track_time
+        when = clip_ok[packing.track_clip[:, None, None], at[:, :, None], at[:, None, :]]
+        eye = torch.eye(places, dtype=torch.bool, device=q.device)
+        allowed = (when & packing.track_ok[:, None, :]) | eye  # Eq. 16 on each track
+        tracks = self.inter.mix(kq, kkv, allowed[:, None])  # [B * K, L, d]
+        y = torch.cat([mat.reshape(-1, d), tracks.reshape(-1, d)])
+        return y.index_select(0, packing.untracks).reshape(b, t, n, d)
 
 
 def clip_time(cfg: DAEConfig, batch: int, steps: int, positions: Tensor | None,

@@ -205,12 +205,15 @@ def test_attention_on_cpu_is_scaled_dot_product_attention_with_its_gradients(key
         torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-10)
 
 
+@pytest.mark.parametrize("segmented", [False, True])
 @pytest.mark.parametrize("ablation", [{}, {"use_intra": False}, {"use_inter": False}])
-def test_dae_packing_the_tokens_that_take_part_keeps_outputs_and_gradients(ablation,
+def test_dae_packing_the_tokens_that_take_part_keeps_outputs_and_gradients(ablation, segmented,
                                                                             monkeypatch):
-    """The MAE pass packs the valid visible tokens of each frame: the same [MAT], the same
-    per-keypoint outputs (zero for the others) and the same gradients as computing every
-    token; NaN in invalid slots stays out."""
+    """The MAE pass packs the valid visible tokens of each frame (and the inter-frame
+    attention follows each keypoint over the frames where it takes part): the same [MAT], the
+    same per-keypoint outputs (zero for the others) and the same gradients as computing every
+    token, for one causal clip and for clips cut into segments; NaN in invalid slots stays
+    out."""
     torch.manual_seed(0)
     cfg = DAEConfig(dim=32, depth=2, heads=4, decoder_dim=16, decoder_depth=1, decoder_heads=2,
                     num_points=6, patch_size=4, **ablation)
@@ -222,8 +225,16 @@ def test_dae_packing_the_tokens_that_take_part_keeps_outputs_and_gradients(ablat
     visible = ~mae.sample_mask(valid, torch.Generator().manual_seed(1))
     assert dae.TokenPacking.of(valid & visible) is not None  # this case packs
 
+    time = {}
+    if segmented:  # two segments per clip, cut at different frames
+        segments = torch.tensor([[0, 0, 0, 1, 1, 1, 1], [0, 1, 1, 1, 1, 1, 1],
+                                 [0, 0, 0, 0, 0, 1, 1]])
+        positions = torch.tensor([[0, 1, 2, 0, 1, 2, 3], [0, 0, 1, 2, 3, 4, 5],
+                                  [0, 1, 2, 3, 4, 0, 1]])
+        time = {"segments": segments, "positions": positions}
+
     def run():
-        out = mae.encoder(flow, coords, valid, visible=visible)
+        out = mae.encoder(flow, coords, valid, visible=visible, **time)
         loss = out.mat.square().sum() + out.tokens.square().sum()
         return out, torch.autograd.grad(loss, list(mae.encoder.parameters()))
 
