@@ -29,6 +29,7 @@ and leaves [MAT] unchanged; inter-frame attention is causal, so a^agg_t depends 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -99,7 +100,8 @@ class TokenPacking:
     ok: bool [B, T, V], the packed slots that hold a token (V = the most tokens any frame
     keeps; the rest are padding); full_ok: bool [B, T, K], the tokens that take part; rows:
     long [B * T * V], the row of [B * T * K] each packed slot reads; source: long [B * T * K],
-    the packed row each token reads back (B * T * V, a zero row, for those taking no part).
+    the packed row each token reads back (B * T * V, a zero row, for those taking no part);
+    padding: long [P], the packed slots (of B * T * V) that hold no token.
 
     For the inter-frame attention, which follows each keypoint across the frames where it
     takes part (its track; [MAT]'s track is every frame), over the blocks' rows [B, T, 1 + V]
@@ -109,17 +111,22 @@ class TokenPacking:
     track_ok: bool [B * K, L], the places that hold a token; track_time: long [B * K, L],
     their frames; track_clip: long [B * K], their clip; untracks: long [B * T * (1 + V)],
     the row of ([MAT]'s tracks [B * T], the keypoints' tracks [B * K * L]) each of the
-    blocks' rows reads back."""
+    blocks' rows reads back. mat_allowed bool [B, 1, T, T] and track_allowed bool
+    [B * K, 1, L, L]: the inter-frame attention's masks on these tracks, set by
+    :meth:`with_time` (once for all blocks)."""
 
     ok: Tensor
     full_ok: Tensor
     rows: Tensor
     source: Tensor
+    padding: Tensor
     track_rows: Tensor
     track_ok: Tensor
     track_time: Tensor
     track_clip: Tensor
     untracks: Tensor
+    mat_allowed: Tensor | None = None
+    track_allowed: Tensor | None = None
 
     @staticmethod
     def of(ok: Tensor) -> TokenPacking | None:
@@ -149,11 +156,24 @@ class TokenPacking:
         # [MAT]'s tracks first; a padding slot reads its frame's [MAT] (dropped later)
         untracks = torch.cat([frame, torch.where(packed_ok, b * t + track_of, frame)], 2)
         return TokenPacking(
-            packed_ok, ok, rows, source,
+            packed_ok, ok, rows, source, (~packed_ok).reshape(-1).nonzero().squeeze(1),
             track_rows.permute(0, 2, 1).reshape(-1),
             track_ok.permute(0, 2, 1).reshape(b * k, length),
             track_time.permute(0, 2, 1).reshape(b * k, length),
             clip.expand(b, k, 1).reshape(-1), untracks.reshape(-1))
+
+    def with_time(self, time_ok: Tensor) -> TokenPacking:
+        """This packing with the inter-frame masks (Eq. 16) of time_ok bool [B or 1, T, T]:
+        frame t reads frame s (and itself) on [MAT]'s track and on each keypoint's."""
+        b, t, _ = self.full_ok.shape
+        clip_ok = time_ok.expand(b, t, t)
+        eye = torch.eye(t, dtype=torch.bool, device=time_ok.device)
+        at = self.track_time
+        when = clip_ok[self.track_clip[:, None, None], at[:, :, None], at[:, None, :]]
+        eye_track = torch.eye(at.shape[1], dtype=torch.bool, device=time_ok.device)
+        allowed = (when & self.track_ok[:, None, :]) | eye_track
+        return dataclasses.replace(self, mat_allowed=(clip_ok | eye)[:, None],
+                                   track_allowed=allowed[:, None])
 
     def pack(self, x: Tensor) -> Tensor:
         """x [B, T, K, *rest] -> [B, T, V, *rest]."""
@@ -185,13 +205,18 @@ class DualAttentionBlock(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
 
     def forward(self, z: Tensor, key_ok: Tensor, time_ok: Tensor | None = None,
-                mat_only: bool = False, packing: TokenPacking | None = None) -> Tensor:
+                mat_only: bool = False, packing: TokenPacking | None = None,
+                rows: Tensor | None = None) -> Tensor:
         """z [B, T, N, d]; key_ok bool [B, T, N]: which tokens may be attended; time_ok bool
         [B, T, T] (optional): frame t may read frame s (default: s <= t, one causal clip).
 
         ``packing``: z holds [MAT] and the packed tokens of :class:`TokenPacking` (N = 1 + V);
-        the inter-frame attention, which follows each keypoint across frames, then runs on the
-        full token axis (its projections on the packed tokens).
+        the inter-frame attention, which follows each keypoint across frames, then runs on
+        each keypoint's track of the frames where it takes part.
+
+        ``rows``: long [R], the rows of the flattened [B * T * N] whose outputs alone are
+        wanted: returns them, [R, d], after their own inter-frame output projection and MLP
+        (every token is still a key of both attentions).
 
         ``mat_only``: return only the [MAT] rows, [B, T, 1, d]. They are the same numbers as
         the full block's: a token's update reads the other tokens only as keys of the
@@ -199,6 +224,8 @@ class DualAttentionBlock(nn.Module):
         so the keypoint queries, their inter-frame attention and their MLP can be skipped."""
         b, t, n, d = z.shape
         if mat_only:
+            if rows is not None:
+                raise ValueError("mat_only and rows are exclusive")
             if not self.use_intra:
                 raise ValueError("mat_only needs the intra-frame attention (use_intra)")
             x = self.norm_intra(z).reshape(b * t, n, d)
@@ -225,7 +252,11 @@ class DualAttentionBlock(nn.Module):
                 q = q.permute(0, 2, 1, 3).reshape(b * n, t, d)
                 kv = kv.permute(0, 2, 1, 3).reshape(b * n, t, 2 * d)
                 y = self.inter.mix(q, kv, allowed).reshape(b, n, t, d).permute(0, 2, 1, 3)
+            if rows is not None:
+                z, y = _take_rows(z, rows), _take_rows(y, rows)
             z = z + self.inter.out(y)  # Eq. 18
+        elif rows is not None:
+            z = _take_rows(z, rows)
         return z + self.mlp(self.norm_mlp(z))  # Eq. 19
 
 
@@ -234,21 +265,22 @@ class DualAttentionBlock(nn.Module):
         """Eq. 15-16 over the packed rows q [B, T, 1 + V, d], kv [..., 2d]: [MAT] over every
         frame, each keypoint over the frames where it takes part (the same numbers as over
         all T frames, whose other keys are masked); returns [B, T, 1 + V, d]."""
+        if packing.track_allowed is None:
+            packing = packing.with_time(time_ok)
         b, t, n, d = q.shape
-        eye = torch.eye(t, dtype=torch.bool, device=q.device)
-        clip_ok = time_ok.expand(b, t, t)
-        mat = self.inter.mix(q[:, :, 0], kv[:, :, 0], (clip_ok | eye)[:, None])  # [B, T, d]
+        mat = self.inter.mix(q[:, :, 0], kv[:, :, 0], packing.mat_allowed)  # [B, T, d]
         places = packing.track_ok.shape[1]
         rows = packing.track_rows
         kq = q.reshape(-1, d).index_select(0, rows).reshape(-1, places, d)
         kkv = kv.reshape(-1, 2 * d).index_select(0, rows).reshape(-1, places, 2 * d)
-        at = packing.track_time
-        when = clip_ok[packing.track_clip[:, None, None], at[:, :, None], at[:, None, :]]
-        eye = torch.eye(places, dtype=torch.bool, device=q.device)
-        allowed = (when & packing.track_ok[:, None, :]) | eye  # Eq. 16 on each track
-        tracks = self.inter.mix(kq, kkv, allowed[:, None])  # [B * K, L, d]
+        tracks = self.inter.mix(kq, kkv, packing.track_allowed)  # [B * K, L, d]
         y = torch.cat([mat.reshape(-1, d), tracks.reshape(-1, d)])
         return y.index_select(0, packing.untracks).reshape(b, t, n, d)
+
+
+def _take_rows(x: Tensor, rows: Tensor) -> Tensor:
+    """x [..., c] -> [R, c], the given rows of its flattened leading axes."""
+    return x.reshape(-1, x.shape[-1]).index_select(0, rows)
 
 
 def clip_time(cfg: DAEConfig, batch: int, steps: int, positions: Tensor | None,
@@ -310,11 +342,15 @@ class DualAttentionEncoder(nn.Module):
         packing = TokenPacking.of(ok)
         flow = flow.reshape(b, t, k, -1)
         if packing is not None:
+            packing = packing.with_time(time_ok)
             flow, coords, ok = packing.pack(flow), packing.pack(coords), packing.ok
         # the patches in the dtype the embedding computes in (a copy: the caller's flow is not
         # touched), invalid / hidden ones zeroed in place (half the time of a `where`)
         flow = flow.to(compute_dtype(flow.device, dtype), copy=packing is None)
-        flow.masked_fill_(~ok[..., None], 0.0)
+        if packing is None:
+            flow.masked_fill_(~ok[..., None], 0.0)
+        else:  # only the padding slots (a pass over their rows, not over every patch)
+            flow.view(-1, flow.shape[-1]).index_fill_(0, packing.padding, 0.0)
         # content embedding of flow / flow_scale, the scale folded into the weight (a division
         # over every patch value cost more than the product itself)
         proj = self.patch_proj
