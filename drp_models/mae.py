@@ -125,8 +125,11 @@ class MotionMAE(nn.Module):
         return self._patches(self._decode(flow, coords, valid, masked, positions, segments))
 
     def _decode(self, flow: Tensor, coords: Tensor, valid: Tensor, masked: Tensor,
-                positions: Tensor | None, segments: Tensor | None) -> Tensor:
-        """The decoder's keypoint tokens [B, T, K, decoder_dim] before its output head."""
+                positions: Tensor | None, segments: Tensor | None,
+                rows: Tensor | None = None) -> Tensor:
+        """The decoder's keypoint tokens [B, T, K, decoder_dim] before its output head; with
+        ``rows`` (long [R], of the flattened [B * T * K]) those tokens alone, [R, decoder_dim],
+        the last block's output projection and MLP computed for them alone."""
         out = self.encoder(flow, coords, valid, visible=~masked, positions=positions,
                            segments=segments)
         b, t, k = valid.shape
@@ -139,9 +142,12 @@ class MotionMAE(nn.Module):
         mat = self.dec_in(out.mat)[:, :, None] + temp
         z = torch.cat([mat, tok], 2)
         key_ok = torch.cat([torch.ones_like(valid[..., :1]), valid], 2)
-        for block in self.dec_blocks:
-            z = block(z, key_ok, time_ok)
-        return z[:, :, 1:]
+        if rows is not None:  # the same tokens among the decoder's rows ([MAT] first)
+            rows = rows + torch.div(rows, k, rounding_mode="floor") + 1
+        last = len(self.dec_blocks) - 1
+        for i, block in enumerate(self.dec_blocks):
+            z = block(z, key_ok, time_ok, rows=rows if i == last else None)
+        return z if rows is not None else z[:, :, 1:]
 
     def _patches(self, tokens: Tensor) -> Tensor:
         """The output head: decoder tokens [..., decoder_dim] -> patches [..., P, P, 2]."""
@@ -156,10 +162,11 @@ class MotionMAE(nn.Module):
         ``dae.clip_time``)."""
         flow, coords, valid = atomic_inputs(batch)
         masked = self.sample_mask(valid, generator)
-        tokens = self._decode(flow, coords, valid, masked, positions, segments)
-        # the scored tokens' rows, gathered by index (a boolean index cost 3x as long)
+        # the scored tokens' rows, gathered by index (a boolean index cost 3x as long); the
+        # decoder's last MLP and output head run on them alone
         rows = masked.reshape(-1).nonzero().squeeze(1)
-        pred = self._patches(tokens.flatten(0, 2).index_select(0, rows))  # the head: on them
+        pred = self._patches(self._decode(flow, coords, valid, masked, positions, segments,
+                                          rows))
         # masked implies valid: no invalid slot is read
         target = flow.flatten(0, 2).index_select(0, rows)
         if self.cfg.flow_scale != 1.0:

@@ -313,11 +313,13 @@ def test_bad_inputs_raise():
         DAEConfig(dim=30, heads=4)
 
 
-def test_loss_is_eq5_of_the_reconstruction_with_its_gradient():
-    """The loss runs the output head on the masked tokens alone: the same value and gradients
-    as Eq. 5 over the full reconstruction."""
+@pytest.mark.parametrize("decoder_depth", [1, 2])
+def test_loss_is_eq5_of_the_reconstruction_with_its_gradient(decoder_depth):
+    """The loss runs the decoder's last output projection and MLP, and the output head, on
+    the masked tokens alone: the same value and gradients as Eq. 5 over the full
+    reconstruction."""
     torch.manual_seed(0)
-    mae = MotionMAE(SMALL)
+    mae = MotionMAE(dataclasses.replace(SMALL, decoder_depth=decoder_depth))
     batch = _batch(seed=4)
     loss, metrics = mae.loss(batch, torch.Generator().manual_seed(5))
     grads = torch.autograd.grad(loss, list(mae.parameters()), allow_unused=True)
