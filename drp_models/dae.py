@@ -100,8 +100,7 @@ class TokenPacking:
     ok: bool [B, T, V], the packed slots that hold a token (V = the most tokens any frame
     keeps; the rest are padding); full_ok: bool [B, T, K], the tokens that take part; rows:
     long [B * T * V], the row of [B * T * K] each packed slot reads; source: long [B * T * K],
-    the packed row each token reads back (B * T * V, a zero row, for those taking no part);
-    padding: long [P], the packed slots (of B * T * V) that hold no token.
+    the packed row each token reads back (B * T * V, a zero row, for those taking no part).
 
     For the inter-frame attention, which follows each keypoint across the frames where it
     takes part (its track; [MAT]'s track is every frame), over the blocks' rows [B, T, 1 + V]
@@ -119,7 +118,6 @@ class TokenPacking:
     full_ok: Tensor
     rows: Tensor
     source: Tensor
-    padding: Tensor
     track_rows: Tensor
     track_ok: Tensor
     track_time: Tensor
@@ -156,7 +154,7 @@ class TokenPacking:
         # [MAT]'s tracks first; a padding slot reads its frame's [MAT] (dropped later)
         untracks = torch.cat([frame, torch.where(packed_ok, b * t + track_of, frame)], 2)
         return TokenPacking(
-            packed_ok, ok, rows, source, (~packed_ok).reshape(-1).nonzero().squeeze(1),
+            packed_ok, ok, rows, source,
             track_rows.permute(0, 2, 1).reshape(-1),
             track_ok.permute(0, 2, 1).reshape(b * k, length),
             track_time.permute(0, 2, 1).reshape(b * k, length),
@@ -345,12 +343,12 @@ class DualAttentionEncoder(nn.Module):
             packing = packing.with_time(time_ok)
             flow, coords, ok = packing.pack(flow), packing.pack(coords), packing.ok
         # the patches in the dtype the embedding computes in (a copy: the caller's flow is not
-        # touched), invalid / hidden ones zeroed in place (half the time of a `where`)
-        flow = flow.to(compute_dtype(flow.device, dtype), copy=packing is None)
-        if packing is None:
-            flow.masked_fill_(~ok[..., None], 0.0)
-        else:  # only the padding slots (a pass over their rows, not over every patch)
-            flow.view(-1, flow.shape[-1]).index_fill_(0, packing.padding, 0.0)
+        # touched); the slots that hold no token (invalid or hidden; padding when packed)
+        # zeroed in place, a pass over their rows alone rather than a fill of every patch
+        flow = flow.to(compute_dtype(flow.device, dtype), copy=packing is None,
+                       memory_format=torch.contiguous_format)
+        empty = (~ok).reshape(-1).nonzero().squeeze(1)
+        flow.view(-1, flow.shape[-1]).index_fill_(0, empty, 0.0)
         # content embedding of flow / flow_scale, the scale folded into the weight (a division
         # over every patch value cost more than the product itself)
         proj = self.patch_proj

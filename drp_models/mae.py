@@ -19,6 +19,7 @@ from torch import Tensor, nn
 from drp_envs.atomic import ATOMIC_KEYS
 from drp_models.config import DAEConfig
 from drp_models.dae import CoordinateEmbedding, DualAttentionBlock, DualAttentionEncoder, clip_time
+from drp_models.squared_error import squared_error_sum
 
 
 def atomic_inputs(batch: dict) -> tuple[Tensor, Tensor, Tensor]:
@@ -47,32 +48,7 @@ def mae_loss(pred: Tensor, target: Tensor, masked: Tensor | None = None) -> Tens
         # only the scored patches are read (the others of ``target`` may hold anything, e.g.
         # the raw flow of invalid slots)
         pred, target = pred[masked], target[masked]
-    return SquaredErrorSum.apply(pred, target) / max(pred.shape[0], 1)
-
-
-class SquaredErrorSum(torch.autograd.Function):
-    """sum((pred - target)^2), computed in float32 (or wider), with its gradients in the
-    inputs' dtypes: one cast, one in-place subtraction and one dot product forward, one cast
-    and one in-place product per gradient backward (the library's mse_loss with the float32
-    copy of a bf16 pred took ~1.6x as long on the MAE's 1.5 M flow values)."""
-
-    @staticmethod
-    def forward(ctx, pred: Tensor, target: Tensor) -> Tensor:  # type: ignore[override]
-        dtype = torch.promote_types(torch.promote_types(pred.dtype, target.dtype),
-                                    torch.float32)
-        diff = pred.to(dtype, copy=True).sub_(target).reshape(-1)
-        ctx.save_for_backward(diff)
-        ctx.dtypes, ctx.shape = (pred.dtype, target.dtype), pred.shape
-        return torch.dot(diff, diff)
-
-    @staticmethod
-    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:  # type: ignore[override]
-        (diff,) = ctx.saved_tensors
-        grads: list[Tensor | None] = [None, None]
-        for i, sign in enumerate((2.0, -2.0)):
-            if ctx.needs_input_grad[i]:  # a copy: the saved diff stays as it is
-                grads[i] = diff.view(ctx.shape).to(ctx.dtypes[i], copy=True).mul_(sign * grad)
-        return grads[0], grads[1]
+    return squared_error_sum(pred, target) / max(pred.shape[0], 1)
 
 
 def random_token_mask(valid: Tensor, ratio: float, generator: torch.Generator | None = None

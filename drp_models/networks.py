@@ -9,6 +9,7 @@ from torch import Tensor, nn
 
 from drp_models.config import ImageConfig
 from drp_models.runtime.device import compute_dtype, no_autocast
+from drp_models.squared_error import squared_error_sum
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 # Table 5 "Image preprocess": x / PIXEL_SCALE - PIXEL_SHIFT maps uint8 [0, 255] to [-0.5, 0.5]
@@ -43,10 +44,9 @@ def image_nll(mean: Tensor, target: Tensor) -> Tensor:
         raise ValueError(f"image_nll: mean {tuple(mean.shape)} != target {tuple(target.shape)}")
     if mean.dim() < 3:
         raise ValueError(f"image_nll expects [..., H, W, C], got {tuple(mean.shape)}")
-    # sum over pixels of 0.5 (mean - target)^2 + ln sqrt(2 pi), averaged over the leading dims;
-    # the squared error summed in one fused pass
+    # sum over pixels of 0.5 (mean - target)^2 + ln sqrt(2 pi), averaged over the leading dims
     frames = math.prod(mean.shape[:-3])
-    squared = nn.functional.mse_loss(mean.float(), target, reduction="sum")
+    squared = squared_error_sum(mean, target)
     return 0.5 * squared / frames + _HALF_LOG_2PI * math.prod(mean.shape[-3:])
 
 
