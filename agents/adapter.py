@@ -24,8 +24,6 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from drp_models.attention import attend
-
 
 class Adapter(nn.Module):
     """Gated residual adapter over the pre-trained posterior feature (deter + stoch groups).
@@ -76,24 +74,12 @@ class Adapter(nn.Module):
         tokens = self.group_embed(z.reshape(-1, self.stoch, self.classes)) + self.group_pos
         gamma, beta = self.film(h).unsqueeze(1).chunk(2, dim=-1)
         tokens = tokens * (1.0 + gamma) + beta  # FiLM from the deterministic state
-        tokens = tokens + self._self_attention(self.attn_norm(tokens))
+        q = self.attn_norm(tokens)
+        tokens = tokens + self.attn(q, q, q, need_weights=False)[0]
         tokens = tokens + self.mlp(self.mlp_norm(tokens))
         structured = self.structured(torch.cat([tokens.flatten(1), h], dim=-1))
         out = self.base(x) + torch.sigmoid(self.gate(x)) * structured
         return F.elu(self.out_norm(out)).reshape(*lead, self.out_dim)
-
-
-    def _self_attention(self, x: Tensor) -> Tensor:
-        """``self.attn`` (multi-head self-attention, its own parameters) over the group tokens
-        x [N, stoch, group_dim], through :func:`drp_models.attention.attend`: on CPU under bf16
-        autocast the library module's attention backward took ~20 ms an update at 512 x 16
-        tokens, the float32 written-out products ~7 ms."""
-        n, length, width = x.shape
-        heads = self.attn.num_heads
-        qkv = F.linear(x, self.attn.in_proj_weight, self.attn.in_proj_bias)
-        q, k, v = qkv.reshape(n, length, 3, heads, width // heads).permute(2, 0, 3, 1, 4)
-        out = attend(q, k, v).transpose(1, 2).reshape(n, length, width)
-        return self.attn.out_proj(out)
 
 
 class MLPProjection(nn.Module):

@@ -46,22 +46,6 @@ def test_adapter_shapes_and_all_paths_trainable():
     assert proj(feat).shape == (3, 7, 10)
 
 
-def test_adapter_attention_is_its_multihead_attention_module():
-    """The Adapter computes its self-attention through drp_models.attention.attend with the
-    parameters of its nn.MultiheadAttention: the module's outputs and gradients."""
-    torch.manual_seed(0)
-    adapter = Adapter(deter=12, stoch=4, classes=5, out_dim=10, group_dim=8, heads=2).double()
-    x = torch.randn(6, 4, 8, dtype=torch.float64, requires_grad=True)
-    weights = torch.randn(6, 4, 8, dtype=torch.float64)
-    params = [x, *adapter.attn.parameters()]
-    got = adapter._self_attention(x)
-    want = adapter.attn(x, x, x, need_weights=False)[0]
-    torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-10)
-    for g, w in zip(torch.autograd.grad((got * weights).sum(), params),
-                    torch.autograd.grad((want * weights).sum(), params), strict=True):
-        torch.testing.assert_close(g, w, atol=1e-12, rtol=1e-10)
-
-
 def test_context_decoder_uses_context_and_drops_tokens_in_training():
     torch.manual_seed(0)
     cfg = ImageConfig(cnn_depth=4)
