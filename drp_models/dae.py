@@ -29,7 +29,6 @@ and leaves [MAT] unchanged; inter-frame attention is causal, so a^agg_t depends 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -111,8 +110,8 @@ class TokenPacking:
     their frames; track_clip: long [B * K], their clip; untracks: long [B * T * (1 + V)],
     the row of ([MAT]'s tracks [B * T], the keypoints' tracks [B * K * L]) each of the
     blocks' rows reads back. mat_allowed bool [B, 1, T, T] and track_allowed bool
-    [B * K, 1, L, L]: the inter-frame attention's masks on these tracks, set by
-    :meth:`with_time` (once for all blocks)."""
+    [B * K, 1, L, L]: the inter-frame attention's masks (Eq. 16) on these tracks, built once
+    for all blocks."""
 
     ok: Tensor
     full_ok: Tensor
@@ -123,13 +122,14 @@ class TokenPacking:
     track_time: Tensor
     track_clip: Tensor
     untracks: Tensor
-    mat_allowed: Tensor | None = None
-    track_allowed: Tensor | None = None
+    mat_allowed: Tensor
+    track_allowed: Tensor
 
     @staticmethod
-    def of(ok: Tensor) -> TokenPacking | None:
-        """The packing of ok bool [B, T, K], or None when it would save less than a quarter
-        of the slots (the packing's copies would cost more than they save)."""
+    def of(ok: Tensor, time_ok: Tensor) -> TokenPacking | None:
+        """The packing of ok bool [B, T, K] in clips whose frame t reads frame s where
+        time_ok bool [B or 1, T, T] (``clip_time``), or None when it would save less than a
+        quarter of the slots (the packing's copies would cost more than they save)."""
         b, t, k = ok.shape
         keep = max(int(ok.sum(-1).max()) if ok.numel() else 0, 1)  # one slot at least
         if keep > 0.75 * k:
@@ -153,25 +153,19 @@ class TokenPacking:
         track_of = (clip * k + index) * length + place.gather(2, index)  # [B, T, V]
         # [MAT]'s tracks first; a padding slot reads its frame's [MAT] (dropped later)
         untracks = torch.cat([frame, torch.where(packed_ok, b * t + track_of, frame)], 2)
-        return TokenPacking(
-            packed_ok, ok, rows, source,
-            track_rows.permute(0, 2, 1).reshape(-1),
-            track_ok.permute(0, 2, 1).reshape(b * k, length),
-            track_time.permute(0, 2, 1).reshape(b * k, length),
-            clip.expand(b, k, 1).reshape(-1), untracks.reshape(-1))
-
-    def with_time(self, time_ok: Tensor) -> TokenPacking:
-        """This packing with the inter-frame masks (Eq. 16) of time_ok bool [B or 1, T, T]:
-        frame t reads frame s (and itself) on [MAT]'s track and on each keypoint's."""
-        b, t, _ = self.full_ok.shape
+        track_ok = track_ok.permute(0, 2, 1).reshape(b * k, length)
+        track_time = track_time.permute(0, 2, 1).reshape(b * k, length)
+        track_clip = clip.expand(b, k, 1).reshape(-1)
+        # Eq. 16 on the tracks: frame t reads frame s (and itself), keys where a token is
         clip_ok = time_ok.expand(b, t, t)
-        eye = torch.eye(t, dtype=torch.bool, device=time_ok.device)
-        at = self.track_time
-        when = clip_ok[self.track_clip[:, None, None], at[:, :, None], at[:, None, :]]
-        eye_track = torch.eye(at.shape[1], dtype=torch.bool, device=time_ok.device)
-        allowed = (when & self.track_ok[:, None, :]) | eye_track
-        return dataclasses.replace(self, mat_allowed=(clip_ok | eye)[:, None],
-                                   track_allowed=allowed[:, None])
+        eye = torch.eye(t, dtype=torch.bool, device=ok.device)
+        when = clip_ok[track_clip[:, None, None], track_time[:, :, None], track_time[:, None, :]]
+        eye_track = torch.eye(length, dtype=torch.bool, device=ok.device)
+        track_allowed = (when & track_ok[:, None, :]) | eye_track
+        return TokenPacking(
+            packed_ok, ok, rows, source, track_rows.permute(0, 2, 1).reshape(-1), track_ok,
+            track_time, track_clip, untracks.reshape(-1), (clip_ok | eye)[:, None],
+            track_allowed[:, None])
 
     def pack(self, x: Tensor) -> Tensor:
         """x [B, T, K, *rest] -> [B, T, V, *rest]."""
@@ -237,11 +231,11 @@ class DualAttentionBlock(nn.Module):
         if self.use_inter:
             x = self.norm_inter(z)
             q, kv = self.inter.q(x), self.inter.kv(x)
-            if time_ok is None:
-                time_ok = torch.ones(t, t, dtype=torch.bool, device=z.device).tril()[None]
             if packing is not None and not mat_only:  # on the tracks of the tokens taking part
-                y = self._inter_on_tracks(q, kv, time_ok, packing)
+                y = self._inter_on_tracks(q, kv, packing)
             else:
+                if time_ok is None:
+                    time_ok = torch.ones(t, t, dtype=torch.bool, device=z.device).tril()[None]
                 when = time_ok.expand(b, t, t)[:, None].expand(-1, n, -1, -1)
                 keys = key_ok.permute(0, 2, 1).reshape(b * n, 1, 1, t)
                 eye = torch.eye(t, dtype=torch.bool, device=z.device)
@@ -258,13 +252,10 @@ class DualAttentionBlock(nn.Module):
         return z + self.mlp(self.norm_mlp(z))  # Eq. 19
 
 
-    def _inter_on_tracks(self, q: Tensor, kv: Tensor, time_ok: Tensor,
-                         packing: TokenPacking) -> Tensor:
+    def _inter_on_tracks(self, q: Tensor, kv: Tensor, packing: TokenPacking) -> Tensor:
         """Eq. 15-16 over the packed rows q [B, T, 1 + V, d], kv [..., 2d]: [MAT] over every
         frame, each keypoint over the frames where it takes part (the same numbers as over
         all T frames, whose other keys are masked); returns [B, T, 1 + V, d]."""
-        if packing.track_allowed is None:
-            packing = packing.with_time(time_ok)
         b, t, n, d = q.shape
         mat = self.inter.mix(q[:, :, 0], kv[:, :, 0], packing.mat_allowed)  # [B, T, d]
         places = packing.track_ok.shape[1]
@@ -337,10 +328,9 @@ class DualAttentionEncoder(nn.Module):
         dtype = self.patch_proj.weight.dtype
         # the tokens that take part (valid, visible) packed to the front of each frame when
         # that saves work (the MAE's pass: half of them are hidden)
-        packing = TokenPacking.of(ok)
+        packing = TokenPacking.of(ok, time_ok)
         flow = flow.reshape(b, t, k, -1)
         if packing is not None:
-            packing = packing.with_time(time_ok)
             flow, coords, ok = packing.pack(flow), packing.pack(coords), packing.ok
         # the patches in the dtype the embedding computes in (a copy: the caller's flow is not
         # touched); the slots that hold no token (invalid or hidden; padding when packed)

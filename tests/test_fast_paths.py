@@ -223,7 +223,8 @@ def test_dae_packing_the_tokens_that_take_part_keeps_outputs_and_gradients(ablat
     valid = torch.rand(3, 7, 6) > 0.2
     flow[~valid] = float("nan")
     visible = ~mae.sample_mask(valid, torch.Generator().manual_seed(1))
-    assert dae.TokenPacking.of(valid & visible) is not None  # this case packs
+    causal = torch.ones(7, 7, dtype=torch.bool).tril()[None]
+    assert dae.TokenPacking.of(valid & visible, causal) is not None  # this case packs
 
     time = {}
     if segmented:  # two segments per clip, cut at different frames
@@ -239,7 +240,7 @@ def test_dae_packing_the_tokens_that_take_part_keeps_outputs_and_gradients(ablat
         return out, torch.autograd.grad(loss, list(mae.encoder.parameters()))
 
     packed, packed_grads = run()
-    monkeypatch.setattr(dae.TokenPacking, "of", staticmethod(lambda ok: None))
+    monkeypatch.setattr(dae.TokenPacking, "of", staticmethod(lambda ok, time_ok: None))
     plain, plain_grads = run()
     assert torch.isfinite(packed.tokens).all()
     assert (packed.tokens[~(valid & visible)] == 0).all()
