@@ -39,15 +39,24 @@ def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None) -> Tenso
 
 
 def _written_out(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None) -> Tensor:
-    """The same function as ``F.scaled_dot_product_attention`` by products and a softmax."""
-    scores = torch.matmul(q * q.shape[-1] ** -0.5, k.transpose(-1, -2))
+    """The same function as ``F.scaled_dot_product_attention`` by products and a softmax.
+
+    A single query (the a^agg pass's [MAT] rows) takes broadcast products and sums: as batched
+    products of one row, the backward's outer products run about twice as long."""
+    single = q.shape[-2] == 1
+    q = q * q.shape[-1] ** -0.5
+    scores = (q * k).sum(-1).unsqueeze(-2) if single else torch.matmul(q, k.transpose(-1, -2))
     if mask is not None:  # an additive -inf bias, not broadcast over the heads: its gradient
         # is the scores' own (a masked fill would be masked again in the backward pass)
         bias = torch.zeros(mask.shape, dtype=scores.dtype, device=scores.device)
         scores = scores + bias.masked_fill_(~mask, float("-inf"))
     if scores.shape[-1] < CPU_SHORT_ROW_KEYS:
-        return torch.matmul(ShortRowSoftmax.apply(scores), v)
-    return torch.matmul(scores.softmax(-1), v)
+        weights = ShortRowSoftmax.apply(scores)
+    else:
+        weights = scores.softmax(-1)
+    if single:
+        return (weights.transpose(-1, -2) * v).sum(-2, keepdim=True)
+    return torch.matmul(weights, v)
 
 
 class ShortRowSoftmax(torch.autograd.Function):

@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 from drp_models.attention import attend
 from drp_models.config import ImageConfig
-from drp_models.networks import preprocess
+from drp_models.networks import conv_transpose_by_phases, preprocess
 
 
 class ContextEncoder(nn.Module):
@@ -153,10 +153,11 @@ class ContextDecoder(nn.Module):
         x = self.linear(feat.reshape(b * t, -1)).reshape(b * t, 8 * self.depth, self.base,
                                                          self.base)
         x = x.contiguous(memory_format=torch.channels_last)  # faster (transposed) convs on CPU
-        for i, up in enumerate(self.ups):
-            x = up(x)
+        phases = x.device.type == "cpu"  # the last two upsamplings (docs/speed.md)
+        for i, (conv, act) in enumerate(self.ups):
+            x = act(conv_transpose_by_phases(x, conv) if phases and i == 2 else conv(x))
             if i < 2:
                 x = self.cross[i](x, ctx[i], frames=t)
-        x = self.out(x).permute(0, 2, 3, 1)
+        x = (conv_transpose_by_phases(x, self.out) if phases else self.out(x)).permute(0, 2, 3, 1)
         x = x.reshape(b, t, self.image_size, self.image_size, self.channels)
         return x[:, 0] if squeeze else x

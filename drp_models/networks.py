@@ -137,6 +137,34 @@ def _conv_by_patches(x: Tensor, conv: nn.Conv2d) -> Tensor:
     return nn.functional.linear(patches.flatten(2), weight, conv.bias)
 
 
+def conv_transpose_by_phases(x: Tensor, conv: nn.ConvTranspose2d) -> Tensor:
+    """``conv`` (stride 2, an even square kernel, equal padding on both axes) of x [N, C, H, W]
+    as one stride-1 convolution for its four output phases: [N, C_out, H_out, W_out] in
+    channels-last layout.
+
+    Output pixel (2m + py, 2n + px) of the unpadded transposed convolution is the sum over
+    a, b < k / 2 of x[m - a, n - b] times the tap (2a + py, 2b + px); so one convolution of x,
+    padded by k / 2 - 1, with the taps of the four phases (flipped) as 4 * C_out output channels,
+    interleaved after. The same map; on CPU, where the library's stride-2 transposed kernels are
+    slow at wide outputs and few channels, faster with its backward at the layers it is used for
+    (docs/speed.md); the padding is cropped off the interleaved map."""
+    (k, kw), (s, sw), (p, pw) = conv.kernel_size, conv.stride, conv.padding
+    if (s, sw) != (2, 2) or k != kw or k % 2 or p != pw or conv.groups != 1 \
+            or conv.dilation != (1, 1) or conv.output_padding != (0, 0):
+        raise ValueError(f"conv_transpose_by_phases takes stride 2, an even square kernel and "
+                         f"equal padding, got {conv}")
+    cin, cout, j = conv.in_channels, conv.out_channels, k // 2
+    taps = conv.weight.reshape(cin, cout, j, 2, j, 2).flip(2, 4)  # [cin, cout, a, py, b, px]
+    weight = taps.permute(3, 5, 1, 0, 2, 4).reshape(4 * cout, cin, j, j)  # (py, px, cout)
+    bias = None if conv.bias is None else conv.bias.repeat(4)
+    # F.pad, not the convolution's own padding: the CPU kernel's padded form is ~2x slower here
+    y = nn.functional.conv2d(nn.functional.pad(x, (j - 1,) * 4), weight, bias)
+    n, _, m, m2 = y.shape
+    y = y.permute(0, 2, 3, 1).reshape(n, m, m2, 2, 2, cout).transpose(2, 3)
+    y = y.reshape(n, 2 * m, 2 * m2, cout)[:, p:2 * m - p, p:2 * m2 - p]
+    return y.permute(0, 3, 1, 2)
+
+
 class ConvDecoder(nn.Module):
     """DreamerV2 image decoder: Linear to 32*depth, then 5-5-6-6 transposed convs to 64 x 64.
 
@@ -182,6 +210,9 @@ class ConvDecoder(nn.Module):
                 x = self.net[2](x.float())
         else:
             x = self.net[2](x)
-        x = self.net[3:](x).permute(0, 2, 3, 1)
+        x = self.net[3:-1](x)
+        last = self.net[-1]
+        x = conv_transpose_by_phases(x, last) if x.device.type == "cpu" else last(x)
+        x = x.permute(0, 2, 3, 1)
         s, c = self.cfg.image_size, self.cfg.channels
         return x.reshape(*lead, s, s, c)

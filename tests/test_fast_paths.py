@@ -12,7 +12,13 @@ from drp_models.config import DAEConfig, ImageConfig, RSSMConfig
 from drp_models.context import ContextDecoder, ContextEncoder, CrossAttention
 from drp_models.latent_dynamics import sample_frames, select_frames
 from drp_models.mae import MotionMAE
-from drp_models.networks import ConvDecoder, ConvEncoder, image_nll, preprocess
+from drp_models.networks import (
+    ConvDecoder,
+    ConvEncoder,
+    conv_transpose_by_phases,
+    image_nll,
+    preprocess,
+)
 from drp_models.optim import adam
 from drp_models.rssm import RSSM
 
@@ -49,6 +55,26 @@ def test_conv_decoder_under_cpu_bf16_autocast_follows_its_float32_function():
     for got, want in zip(mixed, run(False), strict=True):
         scale = want.abs().max()
         torch.testing.assert_close(got / scale, want / scale, atol=1.5e-2, rtol=0)
+
+
+@pytest.mark.parametrize("kernel, padding, size", [(6, 0, 5), (4, 1, 4), (4, 0, 3), (2, 0, 3)])
+def test_transposed_conv_by_phases_is_the_library_map_with_its_gradients(kernel, padding, size):
+    torch.manual_seed(0)
+    conv = torch.nn.ConvTranspose2d(3, 5, kernel, stride=2, padding=padding).double()
+    x = torch.randn(2, 3, size, size, dtype=torch.float64, requires_grad=True)
+    got, want = conv_transpose_by_phases(x, conv), conv(x)
+    assert got.shape == want.shape and got.stride(1) == 1  # channels-last layout
+    torch.testing.assert_close(got, want, atol=1e-12, rtol=0)
+    grad = torch.randn_like(want)
+    inputs = [x, conv.weight, conv.bias]
+    for g, ref in zip(torch.autograd.grad(got, inputs, grad),
+                      torch.autograd.grad(want, inputs, grad), strict=True):
+        torch.testing.assert_close(g, ref, atol=1e-12, rtol=0)
+    for bad in (torch.nn.ConvTranspose2d(3, 5, 5, stride=2),
+                torch.nn.ConvTranspose2d(3, 5, 4, stride=1),
+                torch.nn.ConvTranspose2d(3, 5, 4, stride=2, output_padding=1)):
+        with pytest.raises(ValueError, match="stride 2"):
+            conv_transpose_by_phases(x.float(), bad)
 
 
 @pytest.mark.parametrize("uint8", [True, False])
@@ -180,20 +206,23 @@ def test_attention_under_cpu_bf16_autocast_matches_float32_and_returns_bf16():
     torch.testing.assert_close(attend(q, k, v, mask), reference)
 
 
-@pytest.mark.parametrize("keys", [1, 9, CPU_SHORT_ROW_KEYS, CPU_WRITTEN_OUT_MAX_KEYS, 40])
+@pytest.mark.parametrize("keys", [1, 9, CPU_SHORT_ROW_KEYS, 17, CPU_WRITTEN_OUT_MAX_KEYS, 40])
 @pytest.mark.parametrize("masked", [True, False])
-def test_attention_on_cpu_is_scaled_dot_product_attention_with_its_gradients(keys, masked):
-    """Short key axes take written-out products and a softmax on CPU, long ones the library
-    kernel: the same outputs and gradients as scaled_dot_product_attention either way."""
+@pytest.mark.parametrize("queries", [1, 6])
+def test_attention_on_cpu_is_scaled_dot_product_attention_with_its_gradients(keys, masked,
+                                                                              queries):
+    """Short key axes take written-out products and a softmax on CPU (one query: broadcast
+    products), long ones the library kernel: the same outputs and gradients as
+    scaled_dot_product_attention either way."""
     torch.manual_seed(0)
-    q = torch.randn(3, 2, 6, 8, dtype=torch.float64, requires_grad=True)
+    q = torch.randn(3, 2, queries, 8, dtype=torch.float64, requires_grad=True)
     k, v = (torch.randn(3, 2, keys, 8, dtype=torch.float64, requires_grad=True)
             for _ in range(2))
     mask = None
     if masked:
-        mask = torch.rand(3, 1, 6, keys) > 0.4
+        mask = torch.rand(3, 1, queries, keys) > 0.4
         mask[..., 0] = True  # every row reads a key
-    weights = torch.randn(3, 2, 6, 8, dtype=torch.float64)
+    weights = torch.randn(3, 2, queries, 8, dtype=torch.float64)
 
     def run(fn):
         out = fn(q, k, v, mask)
