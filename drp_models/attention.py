@@ -29,12 +29,17 @@ def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None) -> Tenso
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
     dtype = q.dtype
     with no_autocast(q.device):
-        if dtype == torch.bfloat16:
-            q, k, v = q.float(), k.float(), v.float()
+        if dtype == torch.bfloat16:  # the casts also lay out the rows the products read
+            q, k, v = (x.to(torch.float32, memory_format=torch.contiguous_format)
+                       for x in (q, k, v))
         if k.shape[-2] <= CPU_WRITTEN_OUT_MAX_KEYS:
             out = _written_out(q, k, v, mask)
         else:
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    if out.dtype == dtype:
+        return out
+    if out.dim() == 4:  # cast back into [N, L, heads, d] order, where the callers merge heads
+        return out.transpose(1, 2).to(dtype, memory_format=torch.contiguous_format).transpose(1, 2)
     return out.to(dtype)
 
 
