@@ -78,7 +78,16 @@ class Attention(nn.Module):
 
     def forward(self, xq: Tensor, xkv: Tensor, allowed: Tensor) -> Tensor:
         """xq [N, Lq, d], xkv [N, Lk, d], allowed bool broadcastable to [N, 1, Lq, Lk]."""
-        return self.out(self.mix(self.q(xq), self.kv(xkv), allowed))
+        q, kv = self.project(xq) if xq is xkv else (self.q(xq), self.kv(xkv))
+        return self.out(self.mix(q, kv, allowed))
+
+    def project(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(q(x), kv(x)) of one input by one product with the stacked weights (the same maps;
+        one pass over x, and under autocast one cast of it, instead of two)."""
+        d = self.q.out_features
+        y = F.linear(x, torch.cat([self.q.weight, self.kv.weight]),
+                     torch.cat([self.q.bias, self.kv.bias]))
+        return y[..., :d], y[..., d:]
 
     def mix(self, q: Tensor, kv: Tensor, allowed: Tensor) -> Tensor:
         """The heads' attention of projected queries q [N, Lq, d] over projected keys and
@@ -230,7 +239,7 @@ class DualAttentionBlock(nn.Module):
             z = z + self.intra(x, x, ok).reshape(b, t, n, d)  # Eq. 17 (IntraAttn, Eq. 14)
         if self.use_inter:
             x = self.norm_inter(z)
-            q, kv = self.inter.q(x), self.inter.kv(x)
+            q, kv = self.inter.project(x)
             if packing is not None and not mat_only:  # on the tracks of the tokens taking part
                 y = self._inter_on_tracks(q, kv, packing)
             else:

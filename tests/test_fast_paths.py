@@ -234,6 +234,25 @@ def test_attention_on_cpu_is_scaled_dot_product_attention_with_its_gradients(key
         torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-10)
 
 
+def test_dae_attention_projects_queries_keys_and_values_of_one_input_by_one_product():
+    torch.manual_seed(0)
+    layer = dae.Attention(8, heads=2)
+    x, other = torch.randn(3, 5, 8), torch.randn(3, 4, 8)
+    q, kv = layer.project(x)
+    torch.testing.assert_close(q, layer.q(x), atol=1e-6, rtol=0)
+    torch.testing.assert_close(kv, layer.kv(x), atol=1e-6, rtol=0)
+    allowed = torch.ones(3, 1, 5, 5, dtype=torch.bool)
+    want = layer.out(layer.mix(layer.q(x), layer.kv(x), allowed))
+    torch.testing.assert_close(layer(x, x, allowed), want, atol=1e-6, rtol=0)
+    to_other = torch.ones(3, 1, 5, 4, dtype=torch.bool)
+    cross = layer(x, other, to_other)  # two inputs: two products
+    torch.testing.assert_close(cross, layer.out(layer.mix(layer.q(x), layer.kv(other), to_other)))
+    grads = torch.autograd.grad(layer(x, x, allowed).square().sum(), list(layer.parameters()))
+    ref = torch.autograd.grad(want.square().sum(), list(layer.parameters()))
+    for g, r in zip(grads, ref, strict=True):
+        torch.testing.assert_close(g, r, atol=1e-5, rtol=1e-5)
+
+
 @pytest.mark.parametrize("segmented", [False, True])
 @pytest.mark.parametrize("ablation", [{}, {"use_intra": False}, {"use_inter": False}])
 def test_dae_packing_the_tokens_that_take_part_keeps_outputs_and_gradients(ablation, segmented,
