@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 from drp_models.attention import attend
 from drp_models.config import ImageConfig
-from drp_models.networks import conv_transpose_by_phases, preprocess
+from drp_models.networks import computes_in_cpu_bf16, conv_transpose_by_phases, preprocess
 
 
 class ContextEncoder(nn.Module):
@@ -153,7 +153,7 @@ class ContextDecoder(nn.Module):
         x = self.linear(feat.reshape(b * t, -1)).reshape(b * t, 8 * self.depth, self.base,
                                                          self.base)
         x = x.contiguous(memory_format=torch.channels_last)  # faster (transposed) convs on CPU
-        phases = x.device.type == "cpu"  # the last two upsamplings (docs/speed.md)
+        phases = computes_in_cpu_bf16(x)  # the last two upsamplings (docs/speed.md)
         for i, (conv, act) in enumerate(self.ups):
             x = act(conv_transpose_by_phases(x, conv) if phases and i == 2 else conv(x))
             if i < 2:

@@ -137,6 +137,12 @@ def _conv_by_patches(x: Tensor, conv: nn.Conv2d) -> Tensor:
     return nn.functional.linear(patches.flatten(2), weight, conv.bias)
 
 
+def computes_in_cpu_bf16(x: Tensor) -> bool:
+    """Whether products of ``x`` compute in bf16 on CPU here (under autocast, or bf16 data):
+    the setting the CPU-specific layer forms below were measured to pay in."""
+    return x.device.type == "cpu" and compute_dtype(x.device, x.dtype) == torch.bfloat16
+
+
 def conv_transpose_by_phases(x: Tensor, conv: nn.ConvTranspose2d) -> Tensor:
     """``conv`` (stride 2, an even square kernel, equal padding on both axes) of x [N, C, H, W]
     as one stride-1 convolution for its four output phases: [N, C_out, H_out, W_out] in
@@ -145,9 +151,10 @@ def conv_transpose_by_phases(x: Tensor, conv: nn.ConvTranspose2d) -> Tensor:
     Output pixel (2m + py, 2n + px) of the unpadded transposed convolution is the sum over
     a, b < k / 2 of x[m - a, n - b] times the tap (2a + py, 2b + px); so one convolution of x,
     padded by k / 2 - 1, with the taps of the four phases (flipped) as 4 * C_out output channels,
-    interleaved after. The same map; on CPU, where the library's stride-2 transposed kernels are
-    slow at wide outputs and few channels, faster with its backward at the layers it is used for
-    (docs/speed.md); the padding is cropped off the interleaved map."""
+    interleaved after. The same map; on CPU in bf16, where the library's stride-2 transposed
+    kernels are slow at wide outputs and few channels, faster with its backward at the layers it
+    is used for (in float32 slower at most of them: docs/speed.md); the padding is cropped off
+    the interleaved map."""
     (k, kw), (s, sw), (p, pw) = conv.kernel_size, conv.stride, conv.padding
     if (s, sw) != (2, 2) or k != kw or k % 2 or p != pw or conv.groups != 1 \
             or conv.dilation != (1, 1) or conv.output_padding != (0, 0):
@@ -203,7 +210,8 @@ class ConvDecoder(nn.Module):
         x = (x.reshape(-1, cout, k, k) + first.bias[:, None, None])
         x = x.contiguous(memory_format=torch.channels_last)  # faster transposed convs on CPU
         x = self.net[1](x)
-        if x.device.type == "cpu" and compute_dtype(x.device, x.dtype) == torch.bfloat16:
+        cpu_bf16 = computes_in_cpu_bf16(x)
+        if cpu_bf16:
             # the second transposed conv (5 x 5 input) in float32: the CPU kernel's bf16 form
             # takes about twice as long with its backward at this shape (the others gain)
             with no_autocast(x.device):
@@ -212,7 +220,7 @@ class ConvDecoder(nn.Module):
             x = self.net[2](x)
         x = self.net[3:-1](x)
         last = self.net[-1]
-        x = conv_transpose_by_phases(x, last) if x.device.type == "cpu" else last(x)
+        x = conv_transpose_by_phases(x, last) if cpu_bf16 else last(x)
         x = x.permute(0, 2, 3, 1)
         s, c = self.cfg.image_size, self.cfg.channels
         return x.reshape(*lead, s, s, c)

@@ -142,6 +142,36 @@ def test_context_decoder_matches_per_frame_reference():
     torch.testing.assert_close(dec(feat, maps), ref, atol=1e-5, rtol=0)
 
 
+def test_context_decoder_under_cpu_bf16_autocast_follows_its_float32_function(monkeypatch):
+    """Under CPU bf16 autocast the context decoder's last two upsamplings take the phase form
+    (in float32 the library's kernels): output and gradients within bf16 rounding."""
+    import drp_models.context as context
+
+    calls = []
+    monkeypatch.setattr(context, "conv_transpose_by_phases",
+                        lambda x, conv: calls.append(x.dtype) or conv_transpose_by_phases(x, conv))
+    torch.manual_seed(0)
+    cfg = ImageConfig(cnn_depth=4)
+    enc, dec = ContextEncoder(cfg), ContextDecoder(20, cfg, heads=2).eval()
+    maps = enc(torch.randint(0, 256, (2, 64, 64, 3), dtype=torch.uint8))
+    feat, grad = torch.randn(2, 3, 20), torch.randn(2, 3, 64, 64, 3)
+
+    def run(bf16):
+        dec.zero_grad()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = dec(feat, [m.detach() for m in maps])
+        out.float().backward(grad)
+        return out.float(), dec.out.weight.grad.clone(), dec.linear.weight.grad.clone()
+
+    want = run(False)
+    assert calls == []
+    got = run(True)
+    assert calls == [torch.bfloat16, torch.bfloat16]
+    for g, w in zip(got, want, strict=True):
+        scale = w.abs().max()
+        torch.testing.assert_close(g / scale, w / scale, atol=2e-2, rtol=0)
+
+
 def test_sample_frames_and_the_decoded_mean():
     gen = torch.Generator().manual_seed(0)
     assert sample_frames(4, 10, 1.0, gen, "cpu") is None
