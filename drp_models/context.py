@@ -21,7 +21,8 @@ from torch import Tensor, nn
 
 from drp_models.attention import attend
 from drp_models.config import ImageConfig
-from drp_models.networks import computes_in_cpu_bf16, conv_transpose_by_phases, preprocess
+from drp_models.networks import conv_transpose_by_phases, preprocess
+from drp_models.runtime.device import computes_in_cpu_bf16
 
 
 class ContextEncoder(nn.Module):

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from drp_models.config import ImageConfig
-from drp_models.runtime.device import compute_dtype, no_autocast
+from drp_models.runtime.device import compute_dtype, computes_in_cpu_bf16, no_autocast
 from drp_models.squared_error import squared_error_sum
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -135,12 +135,6 @@ def _conv_by_patches(x: Tensor, conv: nn.Conv2d) -> Tensor:
                            for i in range(h_out) for j in range(w_out)], 1)
     weight = conv.weight.permute(0, 2, 3, 1).reshape(conv.out_channels, -1)  # (kh, kw, C)
     return nn.functional.linear(patches.flatten(2), weight, conv.bias)
-
-
-def computes_in_cpu_bf16(x: Tensor) -> bool:
-    """Whether products of ``x`` compute in bf16 on CPU here (under autocast, or bf16 data):
-    the setting the CPU-specific layer forms below were measured to pay in."""
-    return x.device.type == "cpu" and compute_dtype(x.device, x.dtype) == torch.bfloat16
 
 
 def conv_transpose_by_phases(x: Tensor, conv: nn.ConvTranspose2d) -> Tensor:

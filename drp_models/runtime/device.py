@@ -47,6 +47,12 @@ def compute_dtype(device: torch.device | str, default: torch.dtype) -> torch.dty
     return torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else default
 
 
+def computes_in_cpu_bf16(x: torch.Tensor) -> bool:
+    """Whether products of ``x`` compute in bf16 on CPU here (under autocast, or bf16 data):
+    where the models' CPU-specific layer forms were measured to pay (docs/speed.md)."""
+    return x.device.type == "cpu" and compute_dtype(x.device, x.dtype) == torch.bfloat16
+
+
 def cpu_bf16_supported() -> bool:
     """Whether this CPU computes bf16 natively (AMX tiles or AVX512-BF16)."""
     cpu = getattr(torch, "cpu", None)
