@@ -6,8 +6,11 @@ For a model preset and batch size, a ``DRPModel`` is trained on synthetic clips 
 gradient clipping, Adam (the tree's autocast: bf16 on CUDA, and on CPU with ``cpu_bf16``).
 The data pipeline is left out (`ClipSampler.sample` costs well under a millisecond).
 Stages: ``deconstruct`` (L_MAE, Eq. 5), ``recompose`` (L_dyn, Eq. 6, through a^agg into the
-DAE) and ``joint``; the default sequential schedule spends ``deconstruct_fraction`` (0.5) of
-its steps on the first and the rest on the second, so the ``schedule`` row is their mean.
+DAE) and ``joint``. A `drp pretrain` run's sequential schedule spends ``deconstruct_fraction``
+of its steps on the first stage and the rest on the second, so its mean step is the mix of the
+two: with both stages timed, a ``schedule`` row prints it (``--deconstruct-fraction``, default
+the field's, 0.5; the shipped weights were trained at 1/6). Side by side, the row is formed in
+each round from that round's two stage figures, and its speed-up is the median over rounds.
 Each measurement runs in a fresh process.
 
 ``--baseline-ref REF`` times REF (checked out into a temporary worktree) and this tree in
@@ -27,6 +30,7 @@ import contextlib
 import json
 import os
 import shlex
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -164,6 +168,45 @@ def _worker_args(args, preset: str, batch: int, stage: str, with_set: bool) -> l
     return out
 
 
+def schedule_row(results: dict[str, dict], case: str, fraction: float | None) -> dict | None:
+    """The mean step of a sequential `drp pretrain` schedule, ``fraction`` of it Deconstruct
+    steps, from the two stages' results of ``case`` (printed; None unless both were timed
+    and fit in memory). Side by side: the mix of each round's figures, and their median
+    ratio."""
+    dec, rec = results.get(f"{case} deconstruct"), results.get(f"{case} recompose")
+    if dec is None or rec is None or "oom" in dec or "oom" in rec:
+        return None
+    if fraction is None:
+        from drp_models.pretrain_config import PretrainConfig
+
+        fraction = PretrainConfig().deconstruct_fraction
+    if not 0.0 <= fraction <= 1.0:
+        raise SystemExit(f"--deconstruct-fraction must be in [0, 1], got {fraction}")
+
+    def mix(d: float, r: float) -> float:
+        return fraction * d + (1.0 - fraction) * r
+
+    label = f"{case} schedule ({fraction:.3g} deconstruct)"
+    if "baseline_rounds_s" not in dec:
+        seconds = mix(dec["s_per_update"], rec["s_per_update"])
+        print(f"{label:<28} {seconds:9.3f} {int(case.split()[-1]) / seconds:8.1f}", flush=True)
+        return {"s_per_update": seconds, "deconstruct_fraction": fraction}
+    olds = [mix(d, r) for d, r in zip(dec["baseline_rounds_s"], rec["baseline_rounds_s"],
+                                      strict=True)]
+    news = [mix(d, r) for d, r in zip(dec["new_rounds_s"], rec["new_rounds_s"], strict=True)]
+    ratios = [o / n for o, n in zip(olds, news, strict=True)]
+    for i, (o, n) in enumerate(zip(olds, news, strict=True)):
+        print(f"  {label} round {i + 1}: baseline {o:.3f} s, this tree {n:.3f} s, "
+              f"speed-up {o / n:.2f}x")
+    row = {"baseline_s": statistics.median(olds), "new_s": statistics.median(news),
+           "median_speedup": statistics.median(ratios), "speedups": ratios,
+           "deconstruct_fraction": fraction}
+    print(f"  {label}: median baseline {row['baseline_s']:.3f} s, this tree "
+          f"{row['new_s']:.3f} s, median speed-up {row['median_speedup']:.2f}x over "
+          f"{len(ratios)} rounds", flush=True)
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=["small"])
@@ -177,6 +220,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="PretrainConfig field of this tree (repeatable)")
+    parser.add_argument("--deconstruct-fraction", type=float, default=None,
+                        help="the schedule row's share of Deconstruct steps (default: "
+                             "PretrainConfig's)")
     parser.add_argument("--baseline-ref", default=None, help="git ref to time side by side")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--json", default=None, help="also write the results to this file")
@@ -221,6 +267,11 @@ def main(argv: list[str] | None = None) -> int:
             cuda = f"{r['peak_cuda_gib']:14.2f}" if "peak_cuda_gib" in r else f"{'-':>14}"
             print(f"{name:<28} {r['s_per_update']:9.3f} {r['clips_per_s']:8.1f} "
                   f"{r['peak_rss_mib']:13.0f} {cuda}", flush=True)
+    for p in args.presets:
+        for b in args.batch_sizes:
+            row = schedule_row(results, f"{p} batch {b}", args.deconstruct_fraction)
+            if row is not None:
+                results[f"{p} batch {b} schedule"] = row
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
     print(f"command: {command}")

@@ -73,7 +73,8 @@ def alternate(rounds: int, measure_old: Callable[[], dict], measure_new: Callabl
               f"speed-up {old[key] / new[key]:.2f}x", flush=True)
     ratios = [o / n for o, n in zip(olds, news, strict=True)]
     result = {"baseline_s": statistics.median(olds), "new_s": statistics.median(news),
-              "median_speedup": statistics.median(ratios), "speedups": ratios}
+              "median_speedup": statistics.median(ratios), "speedups": ratios,
+              "baseline_rounds_s": olds, "new_rounds_s": news}
     print(f"  {label}: median baseline {result['baseline_s']:.3f} s, this tree "
           f"{result['new_s']:.3f} s, median speed-up {result['median_speedup']:.2f}x "
           f"over {rounds} rounds", flush=True)
