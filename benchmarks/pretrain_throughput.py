@@ -8,9 +8,10 @@ The data pipeline is left out (`ClipSampler.sample` costs well under a milliseco
 Stages: ``deconstruct`` (L_MAE, Eq. 5), ``recompose`` (L_dyn, Eq. 6, through a^agg into the
 DAE) and ``joint``. A `drp pretrain` run's sequential schedule spends ``deconstruct_fraction``
 of its steps on the first stage and the rest on the second, so its mean step is the mix of the
-two: with both stages timed, a ``schedule`` row prints it (``--deconstruct-fraction``, default
-the field's, 0.5; the shipped weights were trained at 1/6). Side by side, the row is formed in
-each round from that round's two stage figures, and its speed-up is the median over rounds.
+two: with both stages timed, a ``schedule`` row prints it for each ``--deconstruct-fraction``
+(default the field's, 0.5; the shipped weights were trained at 1/6: ``0.5 0.16667`` prints
+both). Side by side, the row is formed in each round from that round's two stage figures, and
+its speed-up is the median over rounds.
 Each measurement runs in a fresh process.
 
 ``--baseline-ref REF`` times REF (checked out into a temporary worktree) and this tree in
@@ -220,9 +221,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="PretrainConfig field of this tree (repeatable)")
-    parser.add_argument("--deconstruct-fraction", type=float, default=None,
-                        help="the schedule row's share of Deconstruct steps (default: "
-                             "PretrainConfig's)")
+    parser.add_argument("--deconstruct-fraction", type=float, nargs="+", default=[None],
+                        help="the schedule rows' shares of Deconstruct steps, one row each "
+                             "(default: PretrainConfig's)")
     parser.add_argument("--baseline-ref", default=None, help="git ref to time side by side")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--json", default=None, help="also write the results to this file")
@@ -269,9 +270,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['peak_rss_mib']:13.0f} {cuda}", flush=True)
     for p in args.presets:
         for b in args.batch_sizes:
-            row = schedule_row(results, f"{p} batch {b}", args.deconstruct_fraction)
-            if row is not None:
-                results[f"{p} batch {b} schedule"] = row
+            for fraction in args.deconstruct_fraction:
+                row = schedule_row(results, f"{p} batch {b}", fraction)
+                if row is not None:
+                    results[f"{p} batch {b} schedule {row['deconstruct_fraction']:.3g}"] = row
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
     print(f"command: {command}")
