@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from drp_models.attention import attend
+from drp_models.attention import attend, attend_stacked
 from drp_models.config import DAEConfig
 from drp_models.runtime.device import compute_dtype
 
@@ -78,16 +78,16 @@ class Attention(nn.Module):
 
     def forward(self, xq: Tensor, xkv: Tensor, allowed: Tensor) -> Tensor:
         """xq [N, Lq, d], xkv [N, Lk, d], allowed bool broadcastable to [N, 1, Lq, Lk]."""
-        q, kv = self.project(xq) if xq is xkv else (self.q(xq), self.kv(xkv))
-        return self.out(self.mix(q, kv, allowed))
+        if xq is xkv:
+            return self.out(attend_stacked(self.project(xq), self.heads, allowed))
+        return self.out(self.mix(self.q(xq), self.kv(xkv), allowed))
 
-    def project(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """(q(x), kv(x)) of one input by one product with the stacked weights (the same maps;
-        one pass over x, and under autocast one cast of it, instead of two)."""
-        d = self.q.out_features
-        y = F.linear(x, torch.cat([self.q.weight, self.kv.weight]),
-                     torch.cat([self.q.bias, self.kv.bias]))
-        return y[..., :d], y[..., d:]
+    def project(self, x: Tensor) -> Tensor:
+        """q(x), k(x) and v(x) stacked in the last axis, [..., 3d] (columns q | k | v, as
+        :func:`attend_stacked` reads them), by one product with the stacked weights: one pass
+        over x, and under autocast one cast of it, instead of two."""
+        return F.linear(x, torch.cat([self.q.weight, self.kv.weight]),
+                        torch.cat([self.q.bias, self.kv.bias]))
 
     def mix(self, q: Tensor, kv: Tensor, allowed: Tensor) -> Tensor:
         """The heads' attention of projected queries q [N, Lq, d] over projected keys and
@@ -238,10 +238,9 @@ class DualAttentionBlock(nn.Module):
             ok = key_ok.reshape(b * t, 1, 1, n)
             z = z + self.intra(x, x, ok).reshape(b, t, n, d)  # Eq. 17 (IntraAttn, Eq. 14)
         if self.use_inter:
-            x = self.norm_inter(z)
-            q, kv = self.inter.project(x)
+            qkv = self.inter.project(self.norm_inter(z))
             if packing is not None and not mat_only:  # on the tracks of the tokens taking part
-                y = self._inter_on_tracks(q, kv, packing)
+                y = self._inter_on_tracks(qkv, packing)
             else:
                 if time_ok is None:
                     time_ok = torch.ones(t, t, dtype=torch.bool, device=z.device).tril()[None]
@@ -250,9 +249,9 @@ class DualAttentionBlock(nn.Module):
                 eye = torch.eye(t, dtype=torch.bool, device=z.device)
                 allowed = (when.reshape(b * n, 1, t, t) & keys) | eye  # Eq. 16 causal mask;
                 # self always allowed
-                q = q.permute(0, 2, 1, 3).reshape(b * n, t, d)
-                kv = kv.permute(0, 2, 1, 3).reshape(b * n, t, 2 * d)
-                y = self.inter.mix(q, kv, allowed).reshape(b, n, t, d).permute(0, 2, 1, 3)
+                qkv = qkv.permute(0, 2, 1, 3).reshape(b * n, t, 3 * d)
+                y = attend_stacked(qkv, self.inter.heads, allowed)
+                y = y.reshape(b, n, t, d).permute(0, 2, 1, 3)
             if rows is not None:
                 z, y = _take_rows(z, rows), _take_rows(y, rows)
             z = z + self.inter.out(y)  # Eq. 18
@@ -261,17 +260,17 @@ class DualAttentionBlock(nn.Module):
         return z + self.mlp(self.norm_mlp(z))  # Eq. 19
 
 
-    def _inter_on_tracks(self, q: Tensor, kv: Tensor, packing: TokenPacking) -> Tensor:
-        """Eq. 15-16 over the packed rows q [B, T, 1 + V, d], kv [..., 2d]: [MAT] over every
-        frame, each keypoint over the frames where it takes part (the same numbers as over
-        all T frames, whose other keys are masked); returns [B, T, 1 + V, d]."""
-        b, t, n, d = q.shape
-        mat = self.inter.mix(q[:, :, 0], kv[:, :, 0], packing.mat_allowed)  # [B, T, d]
+    def _inter_on_tracks(self, qkv: Tensor, packing: TokenPacking) -> Tensor:
+        """Eq. 15-16 over the packed rows' stacked projections qkv [B, T, 1 + V, 3d]: [MAT]
+        over every frame, each keypoint over the frames where it takes part (the same numbers
+        as over all T frames, whose other keys are masked); returns [B, T, 1 + V, d]."""
+        b, t, n, width = qkv.shape
+        d, heads = width // 3, self.inter.heads
+        mat = attend_stacked(qkv[:, :, 0], heads, packing.mat_allowed)  # [B, T, d]
         places = packing.track_ok.shape[1]
-        rows = packing.track_rows
-        kq = q.reshape(-1, d).index_select(0, rows).reshape(-1, places, d)
-        kkv = kv.reshape(-1, 2 * d).index_select(0, rows).reshape(-1, places, 2 * d)
-        tracks = self.inter.mix(kq, kkv, packing.track_allowed)  # [B * K, L, d]
+        tracks = qkv.reshape(-1, width).index_select(0, packing.track_rows)
+        tracks = attend_stacked(tracks.reshape(-1, places, width), heads,
+                                packing.track_allowed)  # [B * K, L, d]
         y = torch.cat([mat.reshape(-1, d), tracks.reshape(-1, d)])
         return y.index_select(0, packing.untracks).reshape(b, t, n, d)
 

@@ -7,7 +7,12 @@ import pytest
 import torch
 
 from drp_models import dae
-from drp_models.attention import CPU_SHORT_ROW_KEYS, CPU_WRITTEN_OUT_MAX_KEYS, attend
+from drp_models.attention import (
+    CPU_SHORT_ROW_KEYS,
+    CPU_WRITTEN_OUT_MAX_KEYS,
+    attend,
+    attend_stacked,
+)
 from drp_models.config import DAEConfig, ImageConfig, RSSMConfig
 from drp_models.context import ContextDecoder, ContextEncoder, CrossAttention
 from drp_models.latent_dynamics import sample_frames, select_frames
@@ -264,13 +269,62 @@ def test_attention_on_cpu_is_scaled_dot_product_attention_with_its_gradients(key
         torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-10)
 
 
+@pytest.mark.parametrize("length", [1, 9, CPU_SHORT_ROW_KEYS, 17, CPU_WRITTEN_OUT_MAX_KEYS, 40])
+@pytest.mark.parametrize("mask_shape", [None, (3, 1, 1), (3, 1, -1), (1, 1, -1)])
+def test_stacked_self_attention_is_attention_of_its_slices_with_its_gradients(length,
+                                                                             mask_shape):
+    """attend_stacked (on CPU up to 32 keys one autograd function over the stacked q | k | v,
+    beyond them the library kernel) gives the outputs and the gradient of ``attend`` over the
+    three slices, the heads merged, for key masks, full masks and a mask shared by the
+    batch."""
+    torch.manual_seed(0)
+    heads, dh = 2, 4
+    qkv = torch.randn(3, length, 3 * heads * dh, dtype=torch.float64, requires_grad=True)
+    mask = None
+    if mask_shape is not None:
+        mask = torch.rand(*(length if s == -1 else s for s in mask_shape), length) > 0.4
+        mask |= torch.eye(length, dtype=torch.bool)[: mask.shape[-2]]  # every row reads a key
+    weights = torch.randn(3, length, heads * dh, dtype=torch.float64)
+
+    def reference(x):
+        q, k, v = x.view(3, length, 3, heads, dh).permute(2, 0, 3, 1, 4)
+        return attend(q, k, v, mask).transpose(1, 2).reshape(3, length, heads * dh)
+
+    got, want = attend_stacked(qkv, heads, mask), reference(qkv)
+    torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-10)
+    (grad,) = torch.autograd.grad((got * weights).sum(), qkv)
+    (grad_want,) = torch.autograd.grad((want * weights).sum(), qkv)
+    torch.testing.assert_close(grad, grad_want, atol=1e-12, rtol=1e-10)
+    with pytest.raises(ValueError, match="3 x heads"):
+        attend_stacked(qkv[..., 1:], heads, mask)
+
+
+def test_stacked_self_attention_under_cpu_bf16_autocast_computes_in_float32():
+    """bf16 inputs under CPU autocast: a bf16 result within bf16 rounding of the float32
+    attention of the same (rounded) inputs, and a bf16 gradient."""
+    torch.manual_seed(0)
+    qkv = torch.randn(4, 9, 24).to(torch.bfloat16).requires_grad_()
+    mask = torch.rand(4, 1, 1, 9) > 0.3
+    mask[..., 0] = True
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = attend_stacked(qkv, 2, mask)
+    assert out.dtype == torch.bfloat16
+    (grad,) = torch.autograd.grad(out.float().sum(), qkv)
+    assert grad.dtype == torch.bfloat16
+    exact = qkv.detach().float().requires_grad_()
+    want = attend_stacked(exact, 2, mask)
+    (grad_want,) = torch.autograd.grad(want.sum(), exact)
+    torch.testing.assert_close(out.float(), want, atol=1e-2, rtol=1e-2)
+    torch.testing.assert_close(grad.float(), grad_want, atol=2e-2, rtol=2e-2)
+
+
 def test_dae_attention_projects_queries_keys_and_values_of_one_input_by_one_product():
     torch.manual_seed(0)
     layer = dae.Attention(8, heads=2)
     x, other = torch.randn(3, 5, 8), torch.randn(3, 4, 8)
-    q, kv = layer.project(x)
-    torch.testing.assert_close(q, layer.q(x), atol=1e-6, rtol=0)
-    torch.testing.assert_close(kv, layer.kv(x), atol=1e-6, rtol=0)
+    qkv = layer.project(x)
+    torch.testing.assert_close(qkv[..., :8], layer.q(x), atol=1e-6, rtol=0)
+    torch.testing.assert_close(qkv[..., 8:], layer.kv(x), atol=1e-6, rtol=0)
     allowed = torch.ones(3, 1, 5, 5, dtype=torch.bool)
     want = layer.out(layer.mix(layer.q(x), layer.kv(x), allowed))
     torch.testing.assert_close(layer(x, x, allowed), want, atol=1e-6, rtol=0)
