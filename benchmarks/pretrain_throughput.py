@@ -31,7 +31,6 @@ import contextlib
 import json
 import os
 import shlex
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -44,7 +43,9 @@ from side_by_side import (  # noqa: E402
     alternate,
     checkout,
     peak_rss_mib,
+    print_round,
     run_worker,
+    summarize,
     use_tree,
 )
 
@@ -195,17 +196,9 @@ def schedule_row(results: dict[str, dict], case: str, fraction: float | None) ->
     olds = [mix(d, r) for d, r in zip(dec["baseline_rounds_s"], rec["baseline_rounds_s"],
                                       strict=True)]
     news = [mix(d, r) for d, r in zip(dec["new_rounds_s"], rec["new_rounds_s"], strict=True)]
-    ratios = [o / n for o, n in zip(olds, news, strict=True)]
     for i, (o, n) in enumerate(zip(olds, news, strict=True)):
-        print(f"  {label} round {i + 1}: baseline {o:.3f} s, this tree {n:.3f} s, "
-              f"speed-up {o / n:.2f}x")
-    row = {"baseline_s": statistics.median(olds), "new_s": statistics.median(news),
-           "median_speedup": statistics.median(ratios), "speedups": ratios,
-           "deconstruct_fraction": fraction}
-    print(f"  {label}: median baseline {row['baseline_s']:.3f} s, this tree "
-          f"{row['new_s']:.3f} s, median speed-up {row['median_speedup']:.2f}x over "
-          f"{len(ratios)} rounds", flush=True)
-    return row
+        print_round(label, i, o, n)
+    return {**summarize(label, olds, news), "deconstruct_fraction": fraction}
 
 
 def main(argv: list[str] | None = None) -> int:

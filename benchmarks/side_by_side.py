@@ -4,7 +4,8 @@ Speeds on a shared 2-core machine drift by up to ~1.5x over an hour, so a speed-
 meaningful when both versions run in the same session, alternating. :func:`checkout` puts a ref
 into a temporary worktree; :func:`run_worker` runs a benchmark script in worker mode against a
 source tree (that tree first on ``sys.path``) and returns the JSON line it prints;
-:func:`alternate` runs old and new in turns and reports each round and the median ratio.
+:func:`alternate` runs old and new in turns and reports each round and the median ratio
+(:func:`print_round`, :func:`summarize`).
 """
 
 from __future__ import annotations
@@ -69,15 +70,26 @@ def alternate(rounds: int, measure_old: Callable[[], dict], measure_new: Callabl
         old, new = measure_old(), measure_new()
         olds.append(old[key])
         news.append(new[key])
-        print(f"  {label} round {r + 1}: baseline {old[key]:.3f} s, this tree {new[key]:.3f} s, "
-              f"speed-up {old[key] / new[key]:.2f}x", flush=True)
+        print_round(label, r, old[key], new[key])
+    return summarize(label, olds, news)
+
+
+def print_round(label: str, index: int, old: float, new: float) -> None:
+    """One round's line: both figures (seconds) and their ratio."""
+    print(f"  {label} round {index + 1}: baseline {old:.3f} s, this tree {new:.3f} s, "
+          f"speed-up {old / new:.2f}x", flush=True)
+
+
+def summarize(label: str, olds: list[float], news: list[float]) -> dict:
+    """The medians of paired rounds (seconds, lower is better) and of their ratios, printed;
+    the per-round figures kept (``baseline_rounds_s``, ``new_rounds_s``)."""
     ratios = [o / n for o, n in zip(olds, news, strict=True)]
     result = {"baseline_s": statistics.median(olds), "new_s": statistics.median(news),
               "median_speedup": statistics.median(ratios), "speedups": ratios,
               "baseline_rounds_s": olds, "new_rounds_s": news}
     print(f"  {label}: median baseline {result['baseline_s']:.3f} s, this tree "
           f"{result['new_s']:.3f} s, median speed-up {result['median_speedup']:.2f}x "
-          f"over {rounds} rounds", flush=True)
+          f"over {len(ratios)} rounds", flush=True)
     return result
 
 
