@@ -136,6 +136,9 @@ class FinetuneConfig:
     # On CPU, keep freed memory for reuse (glibc: no mmap for large blocks, no heap trimming;
     # drp_models.runtime.allocator): the update's temporaries are not page-faulted in anew.
     keep_freed_memory: bool = True
+    # The networks' ELUs computed in place: one activation kept for backward instead of two,
+    # the same function (drp_models.runtime.inplace; docs/speed.md).
+    inplace_activations: bool = True
     memory_check: bool = True  # refuse a run whose update cannot fit (agents/memory.py)
 
     # --- update cost (docs/costs.md) ------------------------------------------------------------

@@ -55,6 +55,7 @@ from agents.variants import Variant
 from agents.world_model import WorldModel
 from drp_models.runtime.allocator import keep_freed_memory
 from drp_models.runtime.device import default_device
+from drp_models.runtime.inplace import inplace_activations
 from drp_models.runtime.stop_signals import stop_on_signals, stop_requested
 
 
@@ -114,6 +115,8 @@ class Finetuner:
                                       device=self.device, seed=self.seed)
         self.behavior = ActorCritic(self.world_model.rssm.feature_dim, self.action_dim,
                                     config).to(self.device)
+        for module in (self.world_model, self.behavior):
+            inplace_activations(module, config.inplace_activations)
         self.replay = ReplayBuffer(config.replay_capacity, space, self.action_dim,
                                    seq_len=config.seq_len, seed=self.seed, num_envs=self.num_envs,
                                    context=self.world_model.context)

@@ -105,6 +105,10 @@ def worker(args: argparse.Namespace) -> dict:
     torch.manual_seed(0)
     model_cfg = get_preset(args.preset)
     model = DRPModel(model_cfg).to(device).train()
+    if hasattr(cfg, "inplace_activations"):  # as drp pretrain does
+        from drp_models.runtime.inplace import inplace_activations
+
+        inplace_activations(model, cfg.inplace_activations)
     try:  # the optimizer `drp pretrain` builds in this tree
         from drp_models.optim import adam
 

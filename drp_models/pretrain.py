@@ -65,6 +65,7 @@ from drp_models.runtime.distributed import (
     pick_device,
     stop_agreed,
 )
+from drp_models.runtime.inplace import inplace_activations
 from drp_models.runtime.run_folder import CONFIG_FILE, RunLogger
 from drp_models.runtime.run_lock import RunLock
 from drp_models.runtime.stop_signals import stop_on_signals
@@ -183,6 +184,7 @@ def _pretrain(cfg: PretrainConfig, logdir: Path) -> Path:
 
     # Line 1: initialize DAE (zeta), latent dynamics model (theta), image encoder and decoder.
     model = DRPModel(model_cfg).to(device)
+    inplace_activations(model, cfg.inplace_activations)
     optimizer = adam(model.parameters(), cfg.lr, cfg.adam_eps, cfg.fused_adam)
     masking = torch.Generator(device=device)  # draws the MAE masks (Eq. 5)
     masking.manual_seed(cfg.seed * 1000 + ctx.rank)

@@ -28,7 +28,7 @@ from drp_models.runtime.device import autocast
 # PretrainConfig fields a resumed run takes from the new arguments (how long it runs, how often it
 # logs and saves, where it runs); any other difference from the stored run is an error.
 APPLIED_ON_RESUME = ("steps", "log_every", "save_every", "keep_checkpoints", "progress",
-                     "device", "amp", "cpu_bf16", "keep_freed_memory")
+                     "device", "amp", "cpu_bf16", "keep_freed_memory", "inplace_activations")
 SCHEDULES = ("sequential", "joint", "deconstruct")
 # decode_fraction when none is given: the small preset decodes a quarter of each clip's frames
 # for L_dyn's image term, as its fine-tuning does (docs/speed.md has the learning check); the
@@ -76,6 +76,8 @@ class PretrainConfig:
         keep_freed_memory: on CPU, keep freed memory for reuse (glibc: no mmap for large
             blocks, no heap trimming; drp_models.runtime.allocator), so that a step's
             temporaries are not page-faulted in anew.
+        inplace_activations: the networks' ELUs computed in place (one activation kept for
+            backward instead of two; the same function, drp_models.runtime.inplace).
         progress: a tqdm progress bar (rank 0).
     """
 
@@ -101,6 +103,7 @@ class PretrainConfig:
     decode_fraction: float | None = None
     fused_adam: bool = True
     keep_freed_memory: bool = True
+    inplace_activations: bool = True
     progress: bool = True
 
     def __post_init__(self) -> None:

@@ -66,6 +66,9 @@ def test_end_to_end_train_evaluate_resume(small_pretrained, tmp_path):
     ft = Finetuner.from_env("DRP/Reach-v0", pretrained=small_pretrained, logdir=logdir, seed=1,
                             prefill=30, checkpoint_every=40, eval_every=10**6, **TINY)
     assert ft.env_steps == 0 and ft.config.seq_len == 6
+    elus = [m for net in (ft.world_model, ft.behavior) for m in net.modules()
+            if isinstance(m, torch.nn.ELU)]
+    assert elus and all(m.inplace for m in elus)  # config.inplace_activations, on by default
     out = ft.train(60, progress=False)
     # 30 prefill steps, then 2 warm-up updates and one update every 10 env steps
     assert out["env_steps"] == ft.env_steps == 60

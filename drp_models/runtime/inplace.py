@@ -1,0 +1,32 @@
+"""ELU activations computed in place, for training processes.
+
+An ``nn.ELU`` inside an ``nn.Sequential`` reads a tensor that nothing else reads: the output
+of the layer before it (a convolution, a linear map or a LayerNorm, none of whose backward
+passes needs its own output). Computed in place, the ELU writes over that tensor instead of
+allocating another of its size, and its backward pass takes the derivative from the output,
+exp(x) = ELU(x) + 1 for x <= 0, instead of keeping the input as well: one activation kept for
+backward in place of two, and a backward kernel that computes no exponential.
+
+The function is the same. In float32 the gradients agree to rounding; under bf16 autocast the
+output the derivative is read from is rounded to bf16, which moves the small preset's gradients
+by about 1e-4 of their norm, a twentieth of what bf16 itself moves them (docs/speed.md).
+"""
+
+from __future__ import annotations
+
+from torch import nn
+
+
+def inplace_activations(module: nn.Module, enabled: bool = True) -> int:
+    """Make every ``nn.ELU`` that is a direct child of an ``nn.Sequential`` in ``module``
+    compute in place (``enabled``) or not; returns how many were set. ELUs elsewhere (called
+    by a module's own forward, whose input it may read again) are left as they are."""
+    count = 0
+    for parent in module.modules():
+        if not isinstance(parent, nn.Sequential):
+            continue
+        for child in parent.children():
+            if isinstance(child, nn.ELU):
+                child.inplace = bool(enabled)
+                count += 1
+    return count
