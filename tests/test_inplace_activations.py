@@ -9,22 +9,7 @@ from torch import nn
 from drp_models.config import apply_ablation, get_preset
 from drp_models.model import DRPModel
 from drp_models.runtime.inplace import inplace_activations
-
-
-def _clips(cfg, batch: int = 2, steps: int = 6) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(0)
-    k, p, s = cfg.dae.num_points, cfg.dae.patch_size, cfg.image.image_size
-    mask = torch.rand(batch, steps, k, generator=g) > 0.2
-    mask[:, 0] = False
-    is_first = torch.zeros(batch, steps, dtype=torch.bool)
-    is_first[:, 0] = True
-    return {
-        "pixels": torch.randint(0, 256, (batch, steps, s, s, 3), generator=g, dtype=torch.uint8),
-        "atomic_flow": 2.0 * torch.randn(batch, steps, k, p, p, 2, generator=g),
-        "atomic_coords": torch.rand(batch, steps, k, 2, generator=g),
-        "atomic_mask": mask,
-        "is_first": is_first,
-    }
+from tests.test_latent_dynamics import synthetic_clips
 
 
 def _losses_and_grads(model: DRPModel, batch, inplace: bool, bf16: bool):
@@ -47,7 +32,7 @@ def test_inplace_elus_give_the_same_losses_and_gradients(ablation):
     if ablation is not None:
         cfg = apply_ablation(apply_ablation(cfg, "action-free"), ablation)
     model = DRPModel(cfg).train()
-    batch = _clips(cfg)
+    batch = synthetic_clips(b=2, t=6)
     loss, grads = _losses_and_grads(model, batch, inplace=False, bf16=False)
     loss_in, grads_in = _losses_and_grads(model, batch, inplace=True, bf16=False)
     assert torch.allclose(loss_in, loss, rtol=1e-6)

@@ -2,14 +2,19 @@
 
 An ``nn.ELU`` inside an ``nn.Sequential`` reads a tensor that nothing else reads: the output
 of the layer before it (a convolution, a linear map or a LayerNorm, none of whose backward
-passes needs its own output). Computed in place, the ELU writes over that tensor instead of
-allocating another of its size, and its backward pass takes the derivative from the output,
-exp(x) = ELU(x) + 1 for x <= 0, instead of keeping the input as well: one activation kept for
-backward in place of two, and a backward kernel that computes no exponential.
+passes needs its own output). The modules that call such an ELU themselves (``ConvEncoder``,
+``ConvDecoder`` and ``ContextDecoder`` index into their ``Sequential``) pass it a fresh tensor
+too, and a new caller must: an input read again after the ELU would read its output
+(tests/test_inplace_activations.py compares the losses and gradients). Computed in place,
+the ELU writes over that tensor instead of allocating another of its size, and its backward
+pass takes the derivative from the output, exp(x) = ELU(x) + 1 for x <= 0, instead of keeping
+the input as well: one activation kept for backward in place of two, and a backward kernel
+that computes no exponential.
 
 The function is the same. In float32 the gradients agree to rounding; under bf16 autocast the
 output the derivative is read from is rounded to bf16, which moves the small preset's gradients
-by about 1e-4 of their norm, a twentieth of what bf16 itself moves them (docs/speed.md).
+by 1e-4 to 4e-4 of their norm, a twentieth to a fiftieth of what bf16 itself moves them
+(docs/speed.md).
 """
 
 from __future__ import annotations
