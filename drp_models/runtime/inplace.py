@@ -3,8 +3,9 @@
 An ``nn.ELU`` inside an ``nn.Sequential`` reads a tensor that nothing else reads: the output
 of the layer before it (a convolution, a linear map or a LayerNorm, none of whose backward
 passes needs its own output). The modules that call such an ELU themselves (``ConvEncoder``,
-``ConvDecoder`` and ``ContextDecoder`` index into their ``Sequential``) pass it a fresh tensor
-too, and a new caller must: an input read again after the ELU would read its output
+``ConvDecoder`` and ``ContextDecoder`` index into their ``Sequential``; ``RSSM.observe`` runs
+the layers after the first of its dense blocks) pass it a fresh tensor too, and a new caller
+must: an input read again after the ELU would read its output
 (tests/test_inplace_activations.py compares the losses and gradients). Computed in place,
 the ELU writes over that tensor instead of allocating another of its size, and its backward
 pass takes the derivative from the output, exp(x) = ELU(x) + 1 for x <= 0, instead of keeping
