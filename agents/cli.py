@@ -15,8 +15,9 @@ the fine-tuning ones::
     drp plot     LOGDIR... --out curves.png [--metric eval/score] [--label-by name]
 
 Bad input (an unknown variant or env, a missing checkpoint, an env without atomic actions, an
-unknown ``--set`` field) prints one ``drp <command>: error: ...`` line and exits with code 2
-before any training.
+unknown ``--set`` field or a value outside its range, an output path that is a file or lies under
+one) prints one ``drp <command>: error: ...`` line and exits with code 2 before any training and
+before anything is written; ``--quiet`` silences progress bars, never errors or warnings.
 """
 
 from __future__ import annotations
@@ -29,10 +30,12 @@ from pathlib import Path
 
 from agents import demo
 from drp_envs import cli as env_commands
+from drp_envs.output_paths import file_problem, folder_problem
 from drp_models import pretrain_cli, visualize
 from drp_models.data import extract, sim_videos
 from drp_models.overrides import parse_assignments
 from drp_models.runtime.command_errors import (
+    CommandParser,
     one_line_warnings,
     report,
     report_interrupt,
@@ -62,6 +65,13 @@ def _check_env_id(env_id: str) -> None:
 
     if env_id not in gym.registry:
         raise UsageError(f"unknown environment {env_id!r}; DRP environments: {', '.join(ENV_IDS)}")
+
+
+def _check_folder(option: str, path: str | Path) -> None:
+    """An output folder that is a file or lies under one: a UsageError naming it."""
+    problem = folder_problem(path)
+    if problem is not None:
+        raise UsageError(f"{option} {problem}")
 
 
 def _check_device(name: str | None) -> None:
@@ -96,12 +106,15 @@ def _finetune(args: argparse.Namespace) -> int:
             raise UsageError(f"--num-envs must be >= 1, got {args.num_envs}")
         if args.eval_episodes < 1:
             raise UsageError(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
+        if args.seed is not None and args.seed < 0:
+            raise UsageError(f"--seed must be >= 0, got {args.seed}")
         overrides = parse_assignments(args.set or [])
         _check_env_id(args.env)
         _check_device(args.device)
         seed = 0 if args.seed is None else args.seed
         logdir = Path(args.logdir) if args.logdir else default_logdir(variant.name, args.env,
                                                                        seed)
+        _check_folder("--logdir", logdir)
         from agents.finetuner import Finetuner
         from agents.run_setup import read_weights
         from agents.variants import weights_to_load
@@ -225,7 +238,10 @@ def _eval(args: argparse.Namespace) -> int:
         _check_device(args.device)
         if not args.random and not Path(args.checkpoint).exists():
             raise UsageError(f"no checkpoint at {args.checkpoint}")
-        from agents.evaluation import random_policy, run_episodes
+        from agents.evaluation import check_video_path, random_policy, run_episodes
+
+        if args.video is not None:  # before the episodes, not after the last one
+            check_video_path(args.video, "--video")
 
         if args.random:
             import gymnasium as gym
@@ -280,6 +296,9 @@ def _plot(args: argparse.Namespace) -> int:
     from agents.plotting import plot_runs
 
     try:
+        problem = file_problem(args.out, "curves.png")
+        if problem is not None:
+            raise UsageError(f"--out {problem}")
         out = plot_runs(args.logdirs, args.out, metric=args.metric, label_by=args.label_by,
                         band=args.band)
     except ValueError as err:
@@ -304,7 +323,7 @@ def _add_plot(sub: argparse._SubParsersAction) -> None:
 # ------------------------------------------------------------------------------------ parser
 def build_parser() -> argparse.ArgumentParser:
     """The ``drp`` parser with every package's subcommands registered."""
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="drp", description="DRP: RL pre-training from videos (Deconstruct-Recompose)."
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

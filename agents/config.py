@@ -10,6 +10,11 @@ The Action-Specific Dynamics Model's RSSM is the section ``rssm`` (a
 benchmark defaults and overrides are all assignments of the one syntax of
 :mod:`drp_models.overrides`: ``field=value`` and ``rssm.field=value``.
 
+Each field's type and range is declared once, in its annotation (``seq_len: PositiveInt``,
+:mod:`drp_envs.config_fields`), and checked whenever a config is built: by the Python API,
+``--set``, or a config read back from a run folder, a bad value is a one-line ``ValueError``
+naming the field.
+
 Presets (``for_env(env_id, preset)``):
 
 - ``"paper"``: the field defaults (Table 5 + IPV sizes: ASDM RSSM deter 1024, 32 x 32 discrete
@@ -28,14 +33,26 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any
 
+from drp_envs.config_fields import (
+    NonNegativeFloat,
+    NonNegativeInt,
+    OneOf,
+    PositiveFloat,
+    PositiveInt,
+    PositiveUnitFloat,
+    UnitFloat,
+    UnitFloatBelowOne,
+    check_fields,
+)
 from drp_models.config import RSSMConfig
 from drp_models.overrides import override
 
 BENCHMARKS = ("metaworld", "dmcr")
 PRESETS = ("paper", "small", "tiny")
 Z_GRADS = ("detached", "stack")
+DECODER_INITS = ("fresh", "pretrained")
 
 
 @dataclass
@@ -46,85 +63,97 @@ class FinetuneConfig:
     stack (Eq. 7, 8), ASDM / adapter / context sizes, intrinsic bonus, run bookkeeping.
     """
 
-    benchmark: str = "metaworld"  # "metaworld" | "dmcr" (set by for_env from the env id)
+    # "metaworld" | "dmcr" (set by for_env from the env id)
+    benchmark: Annotated[str, OneOf(BENCHMARKS)] = "metaworld"
 
     # --- Table 5: fine-tuning with MBRL ---------------------------------------------------
-    image_size: int = 64  # observation size 64 x 64 x 3, pixels rescaled to [-0.5, 0.5]
-    seq_len: int = 50  # trajectory segment length T
-    prefill: int = 5000  # random exploration: 5000 env steps Meta-World, 1000 DMCR
-    replay_capacity: int = 1_000_000
-    train_every: int = 5  # training frequency: one update every 5 env steps
-    beta_s: float = 1.0  # action-conditional KL weight
-    beta_r: float = 1.0  # representative reward predictor weight
-    intrinsic_weight: float = 1.0  # lambda: 1.0 Meta-World, 0.1 DMCR
-    horizon: int = 15  # imagination horizon H
-    discount: float = 0.99  # gamma
-    lambda_: float = 0.95  # lambda-target discount
-    entropy: float = 1e-4  # entropy regularisation eta
-    batch_size: int = 50  # 50 Meta-World, 16 DMCR
-    model_lr: float = 3e-4  # world model (Adam)
-    actor_lr: float = 8e-5  # actor (Adam)
-    critic_lr: float = 8e-5  # critic (Adam)
-    eval_episodes: int = 10
+    # observation size 64 x 64 x 3, pixels rescaled to [-0.5, 0.5] (the conv stack reads 64)
+    image_size: Annotated[int, OneOf((64,))] = 64
+    seq_len: PositiveInt = 50  # trajectory segment length T
+    prefill: NonNegativeInt = 5000  # random exploration: 5000 env steps Meta-World, 1000 DMCR
+    replay_capacity: PositiveInt = 1_000_000
+    train_every: PositiveInt = 5  # training frequency: one update every 5 env steps
+    beta_s: NonNegativeFloat = 1.0  # action-conditional KL weight
+    beta_r: NonNegativeFloat = 1.0  # representative reward predictor weight
+    intrinsic_weight: NonNegativeFloat = 1.0  # lambda: 1.0 Meta-World, 0.1 DMCR
+    horizon: PositiveInt = 15  # imagination horizon H
+    discount: UnitFloat = 0.99  # gamma
+    lambda_: UnitFloat = 0.95  # lambda-target discount
+    entropy: NonNegativeFloat = 1e-4  # entropy regularisation eta
+    batch_size: PositiveInt = 50  # 50 Meta-World, 16 DMCR
+    model_lr: PositiveFloat = 3e-4  # world model (Adam)
+    actor_lr: PositiveFloat = 8e-5  # actor (Adam)
+    critic_lr: PositiveFloat = 8e-5  # critic (Adam)
+    eval_episodes: PositiveInt = 10
 
     # --- IPV facts (docs/paper.md) -----------------------------------------------------------
-    adam_eps: float = 1e-5
-    grad_clip: float = 100.0
-    warmup_updates: int = 100
-    eval_every: int = 10_000  # env steps
-    target_update_every: int = 100  # updates between copies of the critic into its target
-    actor_layers: int = 4
-    actor_units: int = 400
-    critic_layers: int = 4
-    critic_units: int = 400
+    adam_eps: PositiveFloat = 1e-5
+    grad_clip: PositiveFloat = 100.0
+    warmup_updates: NonNegativeInt = 100
+    eval_every: PositiveInt = 10_000  # env steps
+    target_update_every: PositiveInt = 100  # updates between copies of the critic into its target
+    actor_layers: PositiveInt = 4
+    actor_units: PositiveInt = 400
+    critic_layers: PositiveInt = 4
+    critic_units: PositiveInt = 400
 
     # --- slow fine-tuning of the pre-trained stack ---------------------------------------
-    dae_lr: float = 1e-4  # Eq. 7: L_MAE^ft on the DAE
-    dynamics_lr: float = 3e-5  # Eq. 8: L_dyn^ft on the latent dynamics model (+ its enc/dec)
+    dae_lr: PositiveFloat = 1e-4  # Eq. 7: L_MAE^ft on the DAE
+    # Eq. 8: L_dyn^ft on the latent dynamics model (+ its enc/dec)
+    dynamics_lr: PositiveFloat = 3e-5
     # a re-initialised latent dynamics model (variant no-dyn) learns at model_lr instead.
     # "stack": L_action's gradient also trains the stack through z_t (as APV / IPV train their
     # pre-trained encoder and action-free RSSM), at the stack's own rates above; "detached":
     # z_t enters the ASDM detached (the stack moves by Eq. 7, 8 only). Chosen by measurement
     # on the learning benchmark (docs/learning.md).
-    z_grad: str = "stack"
-    agg_window: int = 25  # a^agg reads its episode's block of this many steps (pre-training T)
+    z_grad: Annotated[str, OneOf(Z_GRADS)] = "stack"
+    # a^agg reads its episode's block of this many steps (pre-training T)
+    agg_window: PositiveInt = 25
 
     # --- Action-Specific Dynamics Model (Eq. 9) --------------------------------------------
     # its RSSM: IPV sizes, KL balance 0.8, free nats 1.0 on DMCR (BENCHMARK_DEFAULTS), 0 else
     rssm: RSSMConfig = field(default_factory=RSSMConfig)
-    reward_layers: int = 4
-    reward_units: int = 400
-    cnn_depth: int = 48  # context encoder / decoder (and the scratch image encoder)
+    reward_layers: NonNegativeInt = 4
+    reward_units: PositiveInt = 400
+    cnn_depth: PositiveInt = 48  # context encoder / decoder (and the scratch image encoder)
     use_image_embed: bool = False  # DMCR: the ASDM also reads the image embedding
-    adapter_dim: int = 1024  # output width of the Adapter (the ASDM's observation input)
-    adapter_group_dim: int = 64  # width of one stochastic-group token inside the Adapter
-    adapter_heads: int = 4
-    context_drop: float = 0.75  # fraction of context key/value tokens dropped in training
-    context_heads: int = 4
+    adapter_dim: PositiveInt = 1024  # output width of the Adapter (the ASDM's observation input)
+    adapter_group_dim: PositiveInt = 64  # width of one stochastic-group token inside the Adapter
+    adapter_heads: PositiveInt = 4
+    # fraction of context key/value tokens dropped in training
+    context_drop: UnitFloatBelowOne = 0.75
+    context_heads: PositiveInt = 4
+    # Where the ASDM's image decoder p(o_t | s_t, c) of Eq. 9 starts (variants with a latent
+    # dynamics model under the ASDM): "pretrained" (Algorithm 2 line 1) a copy of the latent
+    # dynamics model's decoder, and context encoder where it has one; "fresh" a new context
+    # decoder (Algorithm 2 line 2's randomly initialised ASDM parts). docs/learning.md has the
+    # measurement behind the default.
+    decoder_init: Annotated[str, OneOf(DECODER_INITS)] = "fresh"
 
     # --- return normalisation (DreamerV3; agents/behavior.py) -----------------------------
     return_norm: bool = True  # divide the actor's returns by max(1, EMA 5-95 percentile range)
-    return_norm_decay: float = 0.99
-    return_norm_low: float = 0.05
-    return_norm_high: float = 0.95
-    return_norm_limit: float = 1.0
+    return_norm_decay: UnitFloat = 0.99
+    return_norm_low: UnitFloat = 0.05
+    return_norm_high: UnitFloat = 0.95
+    return_norm_limit: PositiveFloat = 1.0
 
     # --- actor distribution -------------------------------------------------------------------
-    actor_init_std: float = 1.0
-    actor_min_std: float = 0.1
+    actor_init_std: PositiveFloat = 1.0
+    actor_min_std: NonNegativeFloat = 0.1
 
     # --- intrinsic bonus (APV/IPV, agents/intrinsic.py) -------------------------------------
-    intrinsic_proj_dim: int = 128
-    intrinsic_k: int = 16
-    intrinsic_queue: int = 4096
-    intrinsic_avg_window: int = 5
+    intrinsic_proj_dim: PositiveInt = 128
+    intrinsic_k: PositiveInt = 16
+    intrinsic_queue: PositiveInt = 4096
+    intrinsic_avg_window: PositiveInt = 5
 
     # --- run bookkeeping ------------------------------------------------------------------------
-    checkpoint_every: int = 10_000  # env steps (and always at the end of train())
-    log_every: int = 1000  # env steps between training-metric log lines
+    checkpoint_every: PositiveInt = 10_000  # env steps (and always at the end of train())
+    log_every: PositiveInt = 1000  # env steps between training-metric log lines
     eval_video: bool = True  # write an mp4 of the first evaluation episode
-    episode_steps: int | None = None  # override the training env's episode length (None: env's)
-    eval_episode_steps: int | None = None  # override the evaluation episode length
+    # override the training env's episode length (None: the env's)
+    episode_steps: PositiveInt | None = None
+    eval_episode_steps: PositiveInt | None = None  # override the evaluation episode length
     amp: bool = True  # bf16 autocast on CUDA (and on CPU where cpu_bf16 says)
     # bf16 autocast of imagination + actor-critic on CPUs with native bf16 (AMX / AVX512-BF16;
     # ignored elsewhere).
@@ -144,43 +173,21 @@ class FinetuneConfig:
     # --- update cost (docs/costs.md) ------------------------------------------------------------
     # Fraction of each sequence's frames whose image term (Eq. 8 and 9) is decoded; the rest
     # of the losses use every frame. 1.0 is the paper's loss; below 1 an unbiased estimate.
-    decode_fraction: float = 1.0
+    decode_fraction: PositiveUnitFloat = 1.0
     # Fraction of the batch's sequences whose L_MAE^ft (Eq. 7) is computed (a random subset
     # each update); a^agg and the other losses use every sequence. 1.0 is the paper's loss.
-    mae_fraction: float = 1.0
+    mae_fraction: PositiveUnitFloat = 1.0
     # Fraction of the posterior states (B x T) that imagination starts from (a random subset
     # each update). 1.0 is DreamerV2's: every state.
-    imagine_fraction: float = 1.0
+    imagine_fraction: PositiveUnitFloat = 1.0
 
     def __post_init__(self) -> None:
-        if self.benchmark not in BENCHMARKS:
-            raise ValueError(f"benchmark must be one of {BENCHMARKS}, got {self.benchmark!r}")
-        positive = ("seq_len", "replay_capacity", "train_every", "horizon", "batch_size",
-                    "eval_episodes", "adapter_dim",
-                    "adapter_group_dim", "adapter_heads", "cnn_depth", "actor_layers",
-                    "actor_units", "critic_layers", "critic_units", "reward_units",
-                    "target_update_every", "eval_every", "checkpoint_every", "log_every")
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("prefill", "warmup_updates"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("episode_steps", "eval_episode_steps"):  # None: the env's own length
-            if getattr(self, name) is not None and getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1 (or none), got {getattr(self, name)}")
-        if not 0.0 <= self.discount <= 1.0 or not 0.0 <= self.lambda_ <= 1.0:
-            raise ValueError(f"discount and lambda_ must be in [0, 1], got {self.discount}, "
-                             f"{self.lambda_}")
-        if self.z_grad not in Z_GRADS:
-            raise ValueError(f"z_grad must be one of {Z_GRADS}, got {self.z_grad!r}")
-        if self.agg_window < 1:
-            raise ValueError(f"agg_window must be >= 1, got {self.agg_window}")
-        for name in ("decode_fraction", "mae_fraction", "imagine_fraction"):
-            if not 0.0 < getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in (0, 1], got {getattr(self, name)}")
-        if not 0.0 <= self.context_drop < 1.0:
-            raise ValueError(f"context_drop must be in [0, 1), got {self.context_drop}")
+        # every field's type and range, from its annotation (drp_envs.config_fields); then the
+        # rules between fields
+        check_fields(self)
+        if self.return_norm_low >= self.return_norm_high:
+            raise ValueError(f"FinetuneConfig.return_norm_low ({self.return_norm_low}) must be "
+                             f"below return_norm_high ({self.return_norm_high})")
         if self.adapter_dim % self.adapter_heads or self.adapter_group_dim % self.adapter_heads:
             raise ValueError(
                 f"adapter_dim ({self.adapter_dim}) and adapter_group_dim "

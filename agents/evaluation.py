@@ -15,8 +15,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from drp_envs.output_paths import file_problem
 from drp_models.data.video_io import open_video_writer
 from drp_models.runtime.atomic_write import atomic_path
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov")  # containers that take write_video's mp4v
 
 
 def random_policy(action_space: gym.spaces.Box, seed: int = 0) -> Callable[[Any], np.ndarray]:
@@ -43,6 +46,20 @@ def _benchmark(env: gym.Env) -> str | None:
     from agents.config import benchmark_of
 
     return benchmark_of(spec.id)
+
+
+def check_video_path(path: str | Path, option: str = "video") -> Path:
+    """``path`` if `write_video` can write it, else a one-line ValueError naming it (after
+    ``option``): a folder, a path under a file, or a name without a video suffix
+    (:data:`VIDEO_SUFFIXES`)."""
+    path = Path(path)
+    problem = file_problem(path, "eval.mp4")
+    if problem is None and path.suffix.lower() not in VIDEO_SUFFIXES:
+        problem = (f"{path} has no video suffix ({', '.join(VIDEO_SUFFIXES)}); e.g. "
+                   f"{path.with_suffix('.mp4')}")
+    if problem is not None:
+        raise ValueError(f"{option} {problem}")
+    return path
 
 
 def write_video(frames: list[np.ndarray], path: str | Path, fps: int = 20, scale: int = 4) -> Path:
@@ -92,8 +109,10 @@ def run_episodes(
         {"score", "returns", "success_rate" (None when the env reports no success), "episodes",
         "lengths"}.
     """
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
+    if video_path is not None:  # before the first episode, not after the last
+        check_video_path(video_path)
     own = isinstance(env_id_or_env, str)
     env = gym.make(env_id_or_env, **(env_kwargs or {})) if own else env_id_or_env
     returns, lengths, successes = [], [], []

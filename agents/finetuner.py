@@ -49,13 +49,14 @@ from agents.memory import check_update_memory
 from agents.persistence import load_run, save_run
 from agents.policy import ActorPolicy, ActorState
 from agents.replay import ReplayBuffer
-from agents.run_checks import check_env, token_spec_for
+from agents.run_checks import check_env, check_run_arguments, token_spec_for
 from agents.run_setup import start_run
 from agents.variants import Variant
 from agents.world_model import WorldModel
 from drp_models.runtime.allocator import keep_freed_memory
 from drp_models.runtime.device import default_device
 from drp_models.runtime.inplace import inplace_activations
+from drp_models.runtime.run_lock import RunLock, RunLockedError
 from drp_models.runtime.stop_signals import stop_on_signals, stop_requested
 
 
@@ -79,8 +80,9 @@ class Finetuner:
         device: torch.device | str | None = None,
         pretrained_source: str | None = None,
     ) -> None:
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        check_run_arguments(seed, num_envs)
+        if not isinstance(config, FinetuneConfig):
+            raise ValueError(f"config must be a FinetuneConfig, got {type(config).__name__}")
         self.env_id, self.config, self.variant = env_id, config, variant
         self.seed, self.num_envs = int(seed), int(num_envs)
         self.logdir = Path(logdir) if logdir is not None else None
@@ -130,6 +132,7 @@ class Finetuner:
         self._logger = None
         self._last_eval: dict[str, Any] | None = None
         self._without_replay = False  # loaded with with_replay=False: never save or train
+        self._run_lock: RunLock | None = None  # from_env / load take it; else the first write
         if config.memory_check:  # measured on one sequence, before any env step
             self.memory_estimate = check_update_memory(self)
 
@@ -145,8 +148,26 @@ class Finetuner:
         With its replay (to train on) the run folder is locked for this process until
         :meth:`close`. ``with_replay=False`` skips reading the replay file (enough to evaluate
         the policy; the replay stays empty, so do not resume training from such an instance),
-        takes no lock and changes nothing in the folder."""
-        return load_run(cls, path, device, with_replay)
+        takes no lock and changes nothing in the folder. A folder that a live run of this
+        process holds is refused (`drp_models.runtime.run_lock.RunLockedError`): close that
+        run first, or resume through ``from_env(..., take_over=True)``."""
+        ft = load_run(cls, path, device, with_replay)
+        if ft._run_lock is not None:
+            ft._run_lock.owner = f"a fine-tuning run of {ft.env_id}"
+        return ft
+
+    def _hold_folder(self) -> None:
+        """Before writing into ``logdir``: the run must hold it. A run built directly (not by
+        from_env or load) takes the lock now; one whose folder was taken over
+        (``take_over=True``) or whose lock went with :meth:`close` is refused."""
+        if self.logdir is None:
+            return
+        lock = self._run_lock
+        if lock is not None and lock.taken_over:
+            raise RunLockedError(f"{self.logdir} was taken over by another run of this process "
+                                 "(take_over=True): this run no longer writes there")
+        if lock is None or not lock.held:
+            self._run_lock = RunLock(self.logdir, owner=f"a fine-tuning run of {self.env_id}")
 
     def _open_logger(self) -> None:
         """Open the run folder's logger (at the first train/log call). Entries logged after the
@@ -176,6 +197,7 @@ class Finetuner:
         cfg = self.config
         if self._without_replay:
             raise ValueError("this Finetuner was loaded with with_replay=False: it cannot train")
+        self._hold_folder()
         self._open_logger()
         if self._driver is None:
             # a fresh run starts from its seed, a resumed one from a seed of its episode count
@@ -291,6 +313,7 @@ class Finetuner:
         self._log(metrics)
 
     def _log(self, metrics: dict[str, float]) -> None:
+        self._hold_folder()
         self._open_logger()
         if self._logger is not None:
             self._logger.log(self.env_steps, metrics)
@@ -303,10 +326,12 @@ class Finetuner:
         ``replay-<env_steps>.npz``; older checkpoints beyond the newest two are deleted."""
         if self._without_replay:
             raise ValueError("this Finetuner was loaded with with_replay=False: it cannot save")
+        if path is None:
+            self._hold_folder()
         return save_run(self, path)
 
     def close(self) -> None:
-        """Close the environments and the run logger."""
+        """Close the environments and the run logger, and give the run folder back."""
         if self._driver is not None:
             self._driver.close()
             self._driver = None
@@ -314,7 +339,7 @@ class Finetuner:
         if self._logger is not None:
             self._logger.close()
             self._logger = None
-        if getattr(self, "_run_lock", None) is not None:
+        if self._run_lock is not None:
             self._run_lock.release()
 
     def __repr__(self) -> str:

@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
+import numpy as np
 
 from agents.config import FinetuneConfig
 from agents.variants import Variant, check_observation_space, check_pretrained_config
@@ -14,6 +15,16 @@ from drp_envs.atomic import TokenSpec
 
 if TYPE_CHECKING:
     from agents.finetuner import Finetuner
+
+
+def check_run_arguments(seed: Any, num_envs: Any) -> None:
+    """``seed`` a non-negative int and ``num_envs`` a positive int (None: the default), else a
+    one-line ValueError naming the argument."""
+    for name, value, low in (("seed", seed, 0), ("num_envs", num_envs, 1)):
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
+            raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
 
 
 def task_length(env_id: str) -> int | None:

@@ -19,7 +19,7 @@ import torch
 
 from agents.config import FinetuneConfig
 from agents.persistence import apply_resume_changes, resume_changes
-from agents.run_checks import check_episode_lengths
+from agents.run_checks import check_episode_lengths, check_run_arguments
 from agents.variants import get_variant, weights_to_load
 from drp_models.pretrained import PretrainedInfo, load_pretrained, read_pretrained
 from drp_models.runtime.checkpoint import latest_checkpoint
@@ -40,6 +40,7 @@ def start_run(
     logdir: str | Path | None = None,
     num_envs: int | None = None,
     device: torch.device | str | None = None,
+    take_over: bool = False,
     **overrides: Any,
 ) -> Finetuner:
     """``Finetuner.from_env``: a run for ``env_id``; resumed if ``logdir`` holds a checkpoint.
@@ -54,15 +55,21 @@ def start_run(
     A resumed run keeps its stored settings: the arguments given (those left as None are
     not compared) must agree with them, else `agents.persistence.ResumeMismatchError` lists
     the differences; logging/evaluation/checkpoint intervals are applied and recorded.
-    ``logdir`` is locked for this process until ``Finetuner.close``
-    (`drp_models.runtime.run_lock`).
+    ``logdir`` is held by the returned run until ``Finetuner.close`` (or until the run is
+    garbage-collected): another process, or another live run of this process, on the same
+    folder is refused with `drp_models.runtime.run_lock.RunLockedError`; ``take_over=True``
+    takes the folder from a live run of this process instead (that run can no longer write
+    there). A folder that this call made and left empty is removed when it fails.
     """
     v = get_variant("drp" if variant is None else variant)
+    check_run_arguments(seed, num_envs)
     config = FinetuneConfig.for_env(env_id, preset or "small", **overrides)
     device = parse_device(device)
-    lock = RunLock(logdir) if logdir is not None else None
+    lock = (RunLock(logdir, owner=f"a fine-tuning run of {env_id}", take_over=take_over)
+            if logdir is not None else None)
     try:
         if logdir is not None and latest_checkpoint(logdir) is not None:
+            lock.release()  # Finetuner.load takes the folder itself, for the run it returns
             ft = cls.load(logdir, device=device)
             try:
                 if ft.env_id != env_id or variant is not None and ft.variant.name != v.name:
@@ -76,7 +83,6 @@ def start_run(
             except BaseException:
                 ft.close()
                 raise
-            lock.release()  # ft holds the folder through its own lock (taken by load)
             return ft
         check_episode_lengths(config, env_id)
         model, source = None, None

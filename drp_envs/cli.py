@@ -11,6 +11,8 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from drp_envs.output_paths import folder_problem
+
 
 def _positive_int(text: str) -> int:
     value = int(text)
@@ -28,6 +30,10 @@ def _preview(args: argparse.Namespace) -> int:
     if args.env not in gym.registry:
         known = ", ".join(drp_envs.ENV_IDS)
         print(f"drp preview: error: unknown env id {args.env!r}; DRP ids: {known}", file=sys.stderr)
+        return 2
+    problem = folder_problem(args.out)  # before any env is made
+    if problem is not None:
+        print(f"drp preview: error: --out {problem}", file=sys.stderr)
         return 2
     try:
         paths = write_preview(

@@ -10,6 +10,9 @@ Every model hyperparameter of Table 5 (supplementary) and of the IPV setup DRP f
   (DreamerV1/V2 small-world-model sizes); conv depth 16 (widths 16-32-64-128). K, P, rho and the
   image size stay at the paper values so that the same atomic-action data feeds both presets.
 
+Each field's type and range is declared in its annotation and checked when the config is built
+(:mod:`drp_envs.config_fields`): a bad value is a one-line ``ValueError`` naming the field.
+
 The pre-training optimisation settings of Table 5 (T=25, batch 16, Adam lr 3e-4, 6e5 iterations)
 live in ``drp_models.pretrain_config.PretrainConfig``, so that a weights file's config describes
 the network only.
@@ -19,8 +22,18 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
+from drp_envs.config_fields import (
+    NonNegativeFloat,
+    OneOf,
+    PositiveFloat,
+    PositiveInt,
+    Range,
+    UnitFloat,
+    UnitFloatBelowOne,
+    check_fields,
+)
 from drp_models.overrides import override
 
 ActionSource = Literal["mat", "none"]
@@ -31,21 +44,23 @@ ACTION_SOURCES: tuple[str, ...] = ("mat", "none")
 class DAEConfig:
     """Dual-Attention Encoder and its MAE decoder (Section 9, Eq. 5, 13-19; Table 5)."""
 
-    num_points: int = 16  # K, number of tracked keypoints / atomic actions per frame (Table 5)
-    patch_size: int = 16  # P, local optical-flow patch size (Table 5)
-    dim: int = 256  # d, token width
-    depth: int = 6  # L, number of Dual-Attention Blocks (Table 5)
-    heads: int = 8
-    mlp_ratio: float = 4.0
-    max_steps: int = 64  # length of the learned temporal embedding (>= clip length T=25)
-    mask_ratio: float = 0.5  # rho, MAE mask ratio over the valid tokens of a frame (Table 5)
-    decoder_dim: int = 128
-    decoder_depth: int = 2
-    decoder_heads: int = 4
+    # K, number of tracked keypoints / atomic actions per frame (Table 5)
+    num_points: PositiveInt = 16
+    patch_size: PositiveInt = 16  # P, local optical-flow patch size (Table 5)
+    dim: PositiveInt = 256  # d, token width
+    depth: PositiveInt = 6  # L, number of Dual-Attention Blocks (Table 5)
+    heads: PositiveInt = 8
+    mlp_ratio: PositiveFloat = 4.0
+    max_steps: PositiveInt = 64  # length of the learned temporal embedding (>= clip length T=25)
+    # rho, MAE mask ratio over the valid tokens of a frame (Table 5), in (0, 1)
+    mask_ratio: Annotated[float, Range(0, 1, low_open=True, high_open=True)] = 0.5
+    decoder_dim: PositiveInt = 128
+    decoder_depth: PositiveInt = 2
+    decoder_heads: PositiveInt = 4
     # Flow arrives in pixels (o_{t-1} -> o_t at 64 x 64, typically a few pixels); tokens and MAE
     # targets use flow / flow_scale. 1.0 keeps pixel units; set it from data statistics if wanted.
-    flow_scale: float = 1.0
-    coord_frequencies: int = 8  # Fourier frequencies of the (x, y) coordinate embedding
+    flow_scale: PositiveFloat = 1.0
+    coord_frequencies: PositiveInt = 8  # Fourier frequencies of the (x, y) coordinate embedding
     use_coord_emb: bool = True  # ablation "w/o Coord. Emb." (Section 11.1)
     use_temp_emb: bool = True  # ablation "w/o Temp. Emb." (Section 11.1)
     use_intra: bool = True  # ablation "w/o Intra-Atten"
@@ -55,12 +70,9 @@ class DAEConfig:
     global_flow: bool = False
 
     def __post_init__(self) -> None:
+        check_fields(self)  # every field's type and range (drp_envs.config_fields)
         if self.global_flow:
             self.num_points = 1
-        for name in ("num_points", "patch_size", "dim", "depth", "heads", "max_steps",
-                     "decoder_dim", "decoder_depth", "decoder_heads", "coord_frequencies"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"DAEConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.dim % self.heads:
             raise ValueError(
                 f"DAEConfig.dim ({self.dim}) must be divisible by heads ({self.heads})"
@@ -70,10 +82,6 @@ class DAEConfig:
                 f"DAEConfig.decoder_dim ({self.decoder_dim}) must be divisible by decoder_heads "
                 f"({self.decoder_heads})"
             )
-        if not 0.0 < self.mask_ratio < 1.0:
-            raise ValueError(f"DAEConfig.mask_ratio must be in (0, 1), got {self.mask_ratio}")
-        if self.flow_scale <= 0:
-            raise ValueError(f"DAEConfig.flow_scale must be > 0, got {self.flow_scale}")
 
     @property
     def patch_numel(self) -> int:
@@ -85,25 +93,18 @@ class DAEConfig:
 class RSSMConfig:
     """DreamerV2-style RSSM with discrete latents (IPV sizes, docs/paper.md)."""
 
-    deter: int = 1024  # GRU state size
-    hidden: int = 1024  # width of the MLP layers around the GRU
-    stoch: int = 32  # number of categorical latent variables
-    classes: int = 32  # classes per categorical variable
-    kl_balance: float = 0.8  # DreamerV2 KL balancing alpha (weight of the prior-side term)
-    free_nats: float = 0.0  # 0 for pre-training and Meta-World, 1.0 for DMCR
-    unimix: float = 0.0  # uniform mixture in the categorical probabilities (0 = DreamerV2)
+    deter: PositiveInt = 1024  # GRU state size
+    hidden: PositiveInt = 1024  # width of the MLP layers around the GRU
+    stoch: PositiveInt = 32  # number of categorical latent variables
+    classes: PositiveInt = 32  # classes per categorical variable
+    kl_balance: UnitFloat = 0.8  # DreamerV2 KL balancing alpha (weight of the prior-side term)
+    free_nats: NonNegativeFloat = 0.0  # 0 for pre-training and Meta-World, 1.0 for DMCR
+    # uniform mixture in the categorical probabilities (0 = DreamerV2)
+    unimix: UnitFloatBelowOne = 0.0
     layer_norm: bool = True  # LayerNorm GRU and LayerNorm in the MLP layers
 
     def __post_init__(self) -> None:
-        for name in ("deter", "hidden", "stoch", "classes"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"RSSMConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if not 0.0 <= self.kl_balance <= 1.0:
-            raise ValueError(f"RSSMConfig.kl_balance must be in [0, 1], got {self.kl_balance}")
-        if not 0.0 <= self.unimix < 1.0:
-            raise ValueError(f"RSSMConfig.unimix must be in [0, 1), got {self.unimix}")
-        if self.free_nats < 0:
-            raise ValueError(f"RSSMConfig.free_nats must be >= 0, got {self.free_nats}")
+        check_fields(self)  # every field's type and range (drp_envs.config_fields)
 
     @property
     def stoch_dim(self) -> int:
@@ -115,21 +116,12 @@ class RSSMConfig:
 class ImageConfig:
     """Conv image encoder/decoder (DreamerV2 stack; Table 5 image size 64 x 64 x 3)."""
 
-    image_size: int = 64
-    channels: int = 3
-    cnn_depth: int = 48  # conv widths cnn_depth * (1, 2, 4, 8)
+    image_size: Annotated[int, OneOf((64,))] = 64
+    channels: PositiveInt = 3
+    cnn_depth: PositiveInt = 48  # conv widths cnn_depth * (1, 2, 4, 8)
 
     def __post_init__(self) -> None:
-        if self.image_size != 64:
-            raise ValueError(
-                f"ImageConfig.image_size must be 64 (the DreamerV2 conv stack), got "
-                f"{self.image_size}"
-            )
-        if self.channels < 1 or self.cnn_depth < 1:
-            raise ValueError(
-                f"ImageConfig.channels and cnn_depth must be >= 1, got {self.channels}, "
-                f"{self.cnn_depth}"
-            )
+        check_fields(self)  # every field's type and range; image_size 64: the DreamerV2 stack
 
 
 @dataclass
@@ -140,32 +132,24 @@ class ModelConfig:
     rssm: RSSMConfig = field(default_factory=RSSMConfig)
     image: ImageConfig = field(default_factory=ImageConfig)
     # "mat": the RSSM's action is a^agg from [MAT] (DRP, Eq. 6); "none": action-free (IPV baseline).
-    action_source: str = "mat"
-    kl_weight: float = 1.0  # beta_z (Table 5)
-    mae_weight: float = 1.0  # weight of L_MAE in joint pre-training (L = w * L_MAE + L_dyn)
+    action_source: Annotated[str, OneOf(ACTION_SOURCES)] = "mat"
+    kl_weight: NonNegativeFloat = 1.0  # beta_z (Table 5)
+    # weight of L_MAE in joint pre-training (L = w * L_MAE + L_dyn)
+    mae_weight: NonNegativeFloat = 1.0
     # False: L_dyn gradients flow into the DAE through a^agg in joint training (default).
     # True: a^agg is detached before the RSSM, so only L_MAE trains the DAE.
     detach_agg: bool = False
     # IPV's pre-training: the latent dynamics model's image decoder also reads one context frame
     # of the clip by cross-attention (drp_models/context.py). DRP's Eq. 6 has no context.
     context: bool = False
-    context_heads: int = 4  # attention heads of the context cross-attention
-    context_drop: float = 0.75  # fraction of context tokens dropped in training (IPV)
+    context_heads: PositiveInt = 4  # attention heads of the context cross-attention
+    context_drop: UnitFloatBelowOne = 0.75  # fraction of context tokens dropped in training (IPV)
 
     def __post_init__(self) -> None:
+        check_fields(self)  # every field's type and range (drp_envs.config_fields)
         if self.context and (2 * self.image.cnn_depth) % self.context_heads:
             raise ValueError(f"ModelConfig.context_heads ({self.context_heads}) must divide "
                              f"2 * image.cnn_depth ({2 * self.image.cnn_depth})")
-        if not 0.0 <= self.context_drop < 1.0:
-            raise ValueError(f"ModelConfig.context_drop must be in [0, 1), got "
-                             f"{self.context_drop}")
-        if self.action_source not in ACTION_SOURCES:
-            raise ValueError(
-                f"ModelConfig.action_source must be one of {ACTION_SOURCES}, got "
-                f"{self.action_source!r}"
-            )
-        if self.kl_weight < 0 or self.mae_weight < 0:
-            raise ValueError("ModelConfig.kl_weight and mae_weight must be >= 0")
 
     @property
     def action_dim(self) -> int:

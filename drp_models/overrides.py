@@ -65,7 +65,10 @@ def parse_value(key: str, value: Any, kind: Any, where: str = "--set") -> Any:
     ValueError naming the assignment when it cannot be."""
     if not isinstance(value, str):
         return value
-    kinds = typing.get_args(kind) if isinstance(kind, types.UnionType) else (kind,)
+    union = typing.get_origin(kind) in (typing.Union, types.UnionType)
+    kinds = typing.get_args(kind) if union else (kind,)
+    if typing.get_origin(kind) is typing.Literal:  # a choice of texts: checked by the config
+        kinds = tuple({type(choice) for choice in typing.get_args(kind)})
     text = value.strip()
     if type(None) in kinds and text.lower() in _NONE:
         return None

@@ -35,6 +35,7 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from drp_envs.atomic import TokenSpec
+from drp_envs.output_paths import folder_problem
 from drp_models.config import ModelConfig, config_to_dict
 from drp_models.optim import adam
 from drp_models.pretrain_config import (
@@ -87,15 +88,11 @@ def _open_sampler(cfg: PretrainConfig, model_cfg: ModelConfig, logdir: Path, ctx
     from drp_models.data.sampler import ClipSampler
     from drp_models.data.shards import is_cache
 
-    if cfg.data is None:
-        raise ValueError("PretrainConfig.data is required: a video corpus or an extract cache")
-    data = Path(cfg.data).expanduser()
-    if not data.exists():
-        raise FileNotFoundError(f"pre-training data {data} does not exist")
+    data = Path(cfg.data).expanduser()  # there and readable: check_paths
     if is_cache(data):
         cache = data
     else:
-        cache = Path(cfg.cache_dir) if cfg.cache_dir else logdir.parent / f"{logdir.name}-atomic"
+        cache = extraction_folder(cfg, logdir)
         if ctx.rank == 0:  # one extraction; finished shards are never rebuilt
             extract_corpus(data, cache, config=TokenSpec.from_model(model_cfg).atomic_config(),
                            min_frames=cfg.seq_len, seed=cfg.seed, progress=cfg.progress)
@@ -124,6 +121,36 @@ def _to_device(batch: dict, device: torch.device) -> dict:
             for k, v in batch.items()}
 
 
+def check_paths(cfg: PretrainConfig, logdir: Path) -> None:
+    """Refuse, before any work, a run folder or extraction folder that is a file (or lies under
+    one), and data that is not there or is a cache that cannot be read (a ``meta.json`` of
+    something else, a cache of another format, a damaged shard, tokens the model cannot read):
+    a one-line error naming the path."""
+    from drp_models.data.shards import SHARD_GLOB, is_cache, read_cache_config, read_shard
+
+    problem = folder_problem(logdir)
+    if problem is not None:
+        raise ValueError(f"--logdir {problem}")
+    if cfg.data is None:
+        raise ValueError("PretrainConfig.data is required: a video corpus or an extract cache")
+    data = Path(cfg.data).expanduser()
+    if not data.exists():
+        raise FileNotFoundError(f"pre-training data {data} does not exist")
+    if is_cache(data):
+        _check_data_fits_model(read_cache_config(data), cfg.model_config(), data)
+        for shard in sorted(data.glob(SHARD_GLOB)):
+            read_shard(shard)
+        return
+    problem = folder_problem(extraction_folder(cfg, logdir))
+    if problem is not None:
+        raise ValueError(f"the extraction folder (--cache-dir) {problem}")
+
+
+def extraction_folder(cfg: PretrainConfig, logdir: Path) -> Path:
+    """Where raw videos are extracted: ``cache_dir``, by default ``<logdir>-atomic``."""
+    return Path(cfg.cache_dir) if cfg.cache_dir else logdir.parent / f"{logdir.name}-atomic"
+
+
 def _refuse_other_runs(logdir: Path) -> None:
     """A fine-tuning run folder is not a pre-training one: refuse it before writing anything."""
     config = logdir / CONFIG_FILE
@@ -148,17 +175,21 @@ def _read_checkpoint(path: Path, device: torch.device) -> dict:
 
 
 @stop_on_signals
-def pretrain(cfg: PretrainConfig, logdir: str | Path) -> Path:
+def pretrain(cfg: PretrainConfig, logdir: str | Path, take_over: bool = False) -> Path:
     """Run (or resume) DRP pre-training; returns the folder of the final pre-trained weights.
 
-    ``logdir`` is locked for the run's life (`drp_models.runtime.run_lock`). Resuming with a
-    config that differs from the stored run's is an error listing the differences, except for
-    the fields of :data:`APPLIED_ON_RESUME`, which are applied and recorded
-    (``resume_changes`` in config.json). SIGINT / SIGTERM save a checkpoint at the current
-    step and raise `drp_models.runtime.stop_signals.RunInterrupted` (no final weights are
-    written)."""
+    The paths are checked before anything is made (:func:`check_paths`). ``logdir`` is locked
+    for the run's life (`drp_models.runtime.run_lock`): a second run on it, in another process
+    or in this one, is refused; ``take_over=True`` takes it from a run of this process instead.
+    A resumed run says so (step, checkpoint) on stdout. Resuming with a config that differs from
+    the stored run's is an error listing the differences, except for the fields of
+    :data:`APPLIED_ON_RESUME`, which are applied and recorded (``resume_changes`` in
+    config.json). SIGINT / SIGTERM save a checkpoint at the current step and raise
+    `drp_models.runtime.stop_signals.RunInterrupted` (no final weights are written)."""
     logdir = Path(logdir)
-    lock = RunLock(logdir) if int(os.environ.get("RANK", "0")) == 0 else None
+    check_paths(cfg, logdir)
+    lock = (RunLock(logdir, owner="a pre-training run", take_over=take_over)
+            if int(os.environ.get("RANK", "0")) == 0 else None)
     try:
         return _pretrain(cfg, logdir)
     finally:
@@ -203,10 +234,15 @@ def _pretrain(cfg: PretrainConfig, logdir: Path) -> Path:
             raise ValueError(f"{logdir} holds a run of another model ({'; '.join(diffs)}); "
                              "use a new --logdir")
         resume_log = list(state.get("resume_changes", []))
-        for name, (old, new) in resume_changes(state.get("pretrain_config", {}), cfg,
-                                               logdir).items():
+        changes = resume_changes(state.get("pretrain_config", {}), cfg, logdir)
+        for name, (old, new) in changes.items():
             resume_log.append({"step": int(state["step"]), "field": name, "from": old,
                                "to": new})
+        if ctx.rank == 0:  # as drp finetune says it
+            print(f"resuming {logdir} at step {int(state['step'])} (checkpoint {found[1]})",
+                  flush=True)
+            for name, (old, new) in changes.items():
+                print(f"applied on resume: {name} {old!r} -> {new!r}", flush=True)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         step = int(state["step"])

@@ -15,7 +15,13 @@ from drp_models.config import ABLATIONS, apply_ablation, get_preset, preset_name
 from drp_models.overrides import add_field_options, field_values, override, parse_assignments
 from drp_models.pretrain import pretrain
 from drp_models.pretrain_config import SCHEDULES, PretrainConfig
-from drp_models.runtime.command_errors import report, report_interrupt, user_error_message
+from drp_models.runtime.command_errors import (
+    CommandParser,
+    one_line_warnings,
+    report,
+    report_interrupt,
+    user_error_message,
+)
 from drp_models.runtime.device import parse_device
 
 
@@ -29,8 +35,9 @@ def config_from_args(args: argparse.Namespace) -> PretrainConfig:
 
 
 def _run(args: argparse.Namespace) -> int:
-    """``drp pretrain``: bad input (config, data, logdir, device), a run folder in use, an
-    unreadable checkpoint, a full disk are one line on stderr and exit code 2; SIGINT / SIGTERM
+    """``drp pretrain``: bad input (a config value, data that is not a readable cache or corpus,
+    a logdir that is a file, a device), a run folder in use, an unreadable checkpoint, a full
+    disk are one line on stderr and exit code 2, before anything is written; SIGINT / SIGTERM
     save a checkpoint and exit with 128 + the signal number."""
     try:
         parse_device(args.device)
@@ -75,11 +82,13 @@ def add_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentPars
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m drp_models.pretrain``: the same arguments as ``drp pretrain``."""
-    parser = argparse.ArgumentParser(prog="python -m drp_models.pretrain",
+    parser = CommandParser(prog="python -m drp_models.pretrain",
                                      description="Pre-train the DAE and the latent dynamics "
                                      "model on videos (Algorithm 1).")
     _add_arguments(parser)
-    return _run(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    with one_line_warnings():
+        return _run(args)
 
 
 if __name__ == "__main__":

@@ -18,11 +18,27 @@ import dataclasses
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import torch
 
-from drp_models.config import ModelConfig, config_from_dict, config_to_dict, get_preset
+from drp_envs.config_fields import (
+    NonNegativeInt,
+    OneOf,
+    PositiveFloat,
+    PositiveInt,
+    PositiveUnitFloat,
+    Text,
+    UnitFloat,
+    check_fields,
+)
+from drp_models.config import (
+    ModelConfig,
+    config_from_dict,
+    config_to_dict,
+    get_preset,
+    preset_names,
+)
 from drp_models.runtime.device import autocast
 
 # PretrainConfig fields a resumed run takes from the new arguments (how long it runs, how often it
@@ -81,50 +97,35 @@ class PretrainConfig:
         progress: a tqdm progress bar (rank 0).
     """
 
-    preset: str = "small"
+    preset: Annotated[str, OneOf(preset_names())] = "small"
     model: ModelConfig | None = None
-    data: str | None = None
-    cache_dir: str | None = None
-    seq_len: int = 25
-    batch_size: int = 16
-    lr: float = 3e-4
-    adam_eps: float = 1e-5
-    grad_clip: float = 100.0
-    steps: int = 600_000
-    schedule: str = "sequential"
-    deconstruct_fraction: float = 0.5
-    log_every: int = 100
-    save_every: int = 5000
-    keep_checkpoints: int = 2
-    seed: int = 0
+    data: Text | None = None
+    cache_dir: Text | None = None
+    seq_len: PositiveInt = 25
+    batch_size: PositiveInt = 16
+    lr: PositiveFloat = 3e-4
+    adam_eps: PositiveFloat = 1e-5
+    grad_clip: PositiveFloat = 100.0
+    steps: PositiveInt = 600_000
+    schedule: Annotated[str, OneOf(SCHEDULES)] = "sequential"
+    deconstruct_fraction: UnitFloat = 0.5
+    log_every: PositiveInt = 100
+    save_every: PositiveInt = 5000
+    keep_checkpoints: PositiveInt = 2
+    seed: NonNegativeInt = 0
     amp: bool = True
     cpu_bf16: bool = True
-    device: str | None = None
-    decode_fraction: float | None = None
+    device: Text | None = None
+    decode_fraction: PositiveUnitFloat | None = None
     fused_adam: bool = True
     keep_freed_memory: bool = True
     inplace_activations: bool = True
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
-        if not 0.0 <= self.deconstruct_fraction <= 1.0:
-            raise ValueError(
-                f"deconstruct_fraction must be in [0, 1], got {self.deconstruct_fraction}"
-            )
-        for name in ("seq_len", "batch_size", "steps", "log_every", "save_every",
-                     "keep_checkpoints"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"PretrainConfig.{name} must be an int >= 1, got {value!r}")
+        check_fields(self)  # every field's type and range (drp_envs.config_fields)
         if self.decode_fraction is None:
             self.decode_fraction = PRESET_DECODE_FRACTION.get(self.preset, 1.0)
-        if not 0.0 < self.decode_fraction <= 1.0:
-            raise ValueError(f"PretrainConfig.decode_fraction must be in (0, 1], got "
-                             f"{self.decode_fraction}")
-        if self.lr <= 0 or self.adam_eps <= 0 or self.grad_clip <= 0:
-            raise ValueError("PretrainConfig.lr, adam_eps and grad_clip must be > 0")
 
     def autocast(self, device: torch.device) -> AbstractContextManager:
         """The precision region of the losses on ``device`` (``amp``, ``cpu_bf16``)."""
@@ -144,9 +145,14 @@ class PretrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PretrainConfig:
-        """Inverse of `to_dict`."""
+        """Inverse of `to_dict`; an unknown key raises ValueError naming it."""
+        if not isinstance(d, dict):
+            raise ValueError(f"PretrainConfig.from_dict expects a dict, got {type(d).__name__}")
         d = dict(d)
         model = d.pop("model", None)
+        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"PretrainConfig: unknown keys {unknown}")
         return cls(**d, model=config_from_dict(model) if model is not None else None)
 
 

@@ -38,7 +38,9 @@ def test_entropy_term_widens_the_actor_and_its_sign_matters():
     The mode is tanh(mean) and samples stay inside (-1, 1)."""
     for eta, wider in ((1.0, True), (-1.0, False)):
         cfg, wm, ac = _scratch_setup()
-        ac.config = dataclasses.replace(cfg, entropy=eta, return_norm=False)
+        ac.config = dataclasses.replace(cfg, return_norm=False)
+        # FinetuneConfig refuses entropy < 0; the loss's sign is checked past that check
+        object.__setattr__(ac.config, "entropy", eta)
         with torch.no_grad():
             for head in (wm.reward, ac.critic, ac.target_critic):
                 head.net[-1].weight.zero_()

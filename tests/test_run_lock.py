@@ -1,5 +1,7 @@
-"""One live process per run folder: the second process gets one line, a dead holder's lock is
-taken over, temps of killed writers are removed when the lock is taken."""
+"""One live run per run folder: the second process gets one line, a dead holder's lock is
+taken over, a second holder in the same process is refused (or takes the folder over
+explicitly), a folder made for a run that wrote nothing is removed, temps of killed writers are
+removed when the lock is taken."""
 
 import os
 import signal
@@ -57,15 +59,51 @@ def test_lock_of_a_killed_process_is_recovered(tmp_path):
         assert str(os.getpid()) in (run / LOCK_FILE).read_text()
 
 
-def test_reentrant_in_one_process_and_released_by_the_last_holder(tmp_path):
+def test_a_second_holder_in_one_process_is_refused_or_takes_the_folder_over(tmp_path):
     run = tmp_path / "run"
-    outer = RunLock(run)
-    inner = RunLock(run)
-    inner.release()
-    assert _python(TRY, str(run)).wait(timeout=60) == 3  # still held by `outer`
-    outer.release()
-    outer.release()  # twice is fine
+    first = RunLock(run, owner="the first run")
+    with pytest.raises(RunLockedError, match=r"in use by the first run in this process .*"
+                       r"take_over=True"):
+        RunLock(run)
+    assert first.held
+    second = RunLock(run, owner="the second run", take_over=True)
+    assert second.held and not first.held and first.taken_over and not second.taken_over
+    assert _python(TRY, str(run)).wait(timeout=60) == 3  # the process still holds it
+    first.release()  # the old holder has nothing to give back
+    assert second.held and _python(TRY, str(run)).wait(timeout=60) == 3
+    with pytest.raises(RunLockedError, match="the second run"):
+        RunLock(run)
+    second.release()
+    second.release()  # twice is fine
     assert _python(TRY, str(run)).wait(timeout=60) == 0
+
+
+def test_a_holder_left_to_the_garbage_collector_gives_the_folder_back(tmp_path):
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+
+    class Run:  # a run object in a reference cycle: only the garbage collector frees it
+        pass
+
+    old = Run()
+    old.me, old.lock = old, RunLock(run)
+    del old
+    with RunLock(run) as lock:  # refused only while a holder is reachable
+        assert lock.held
+
+
+def test_a_folder_made_for_the_run_and_left_empty_is_removed_on_release(tmp_path):
+    made = tmp_path / "new" / "runs" / "a"
+    RunLock(made).release()
+    assert not (tmp_path / "new").exists()  # with the parents it made
+    kept = tmp_path / "kept"
+    with RunLock(kept):
+        (kept / "config.json").write_text("{}")
+    assert (kept / "config.json").is_file() and (kept / LOCK_FILE).is_file()
+    existing = tmp_path / "existing"
+    existing.mkdir()
+    RunLock(existing).release()
+    assert existing.is_dir()  # not made by the lock: left as it was, lock file and all
 
 
 def test_taking_the_lock_removes_temps_of_killed_writers(tmp_path):

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from drp_envs.atomic import FRAME_KEYS, AtomicConfig
-from drp_models.runtime.atomic_write import atomic_path, write_text
+from drp_models.runtime.atomic_write import CorruptFileError, atomic_path, write_text
 
 FORMAT_VERSION = 1
 META_FILE = "meta.json"
@@ -78,18 +78,57 @@ def write_json(path: Path, data: dict) -> None:
     write_text(path, json.dumps(data, indent=1) + "\n")
 
 
+REBUILD = "delete the cache folder and re-run `drp extract` on its videos"
+
+
+def read_meta(cache_dir: str | Path, writing: bool = False) -> dict[str, Any]:
+    """The ``meta.json`` of a cache folder, refused with a one-line error naming it when it is
+    not JSON (`CorruptFileError`), not a cache's (a folder of something else) or of another
+    cache format (``ValueError``). ``writing``: the advice suits ``drp extract --out``."""
+    folder = Path(cache_dir)
+    meta_path = folder / META_FILE
+    advice = ("use another --out folder" if writing
+              else "point it at a folder written by `drp extract`")
+    try:
+        text = meta_path.read_text()
+    except FileNotFoundError:
+        raise ValueError(f"{folder} is not an atomic-action cache: no {META_FILE}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise CorruptFileError(meta_path, str(err), REBUILD) from err
+    try:
+        meta = json.loads(text)
+    except ValueError as err:
+        raise CorruptFileError(meta_path, f"not JSON: {err}", REBUILD) from err
+    if not isinstance(meta, dict) or not {"format_version", "atomic_config"} <= set(meta):
+        raise ValueError(f"{meta_path} is not the {META_FILE} of an atomic-action cache (it lacks "
+                         f"format_version / atomic_config): {folder} holds something else; "
+                         f"{advice}")
+    if meta["format_version"] != FORMAT_VERSION:
+        raise ValueError(f"{folder} holds an atomic-action cache of format version "
+                         f"{meta['format_version']!r}; this version of drp reads version "
+                         f"{FORMAT_VERSION}: {'use another --out folder' if writing else REBUILD}")
+    return meta
+
+
+def _differences(old: Any, new: Any, prefix: str) -> list[str]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        return [d for k in sorted(set(old) | set(new))
+                for d in _differences(old.get(k), new.get(k), f"{prefix}.{k}")]
+    return [] if old == new else [f"{prefix} {old!r} vs {new!r}"]
+
+
 def check_meta(out_dir: Path, meta: dict) -> None:
-    """Write ``meta.json``, or refuse a cache folder built with different settings."""
+    """Write ``meta.json``, or refuse a cache folder built with different settings (or holding a
+    ``meta.json`` that is not a cache's)."""
     meta_path = out_dir / META_FILE
     if meta_path.exists():
-        existing = json.loads(meta_path.read_text())
-        keys = ("format_version", "atomic_config", "min_frames", "seed")
-        differ = [k for k in keys if existing.get(k) != meta[k]]
+        existing = read_meta(out_dir, writing=True)
+        differ = [d for k in ("format_version", "atomic_config", "min_frames", "seed")
+                  for d in _differences(existing.get(k), meta[k], k)]
         if differ:
             raise ValueError(
-                f"{out_dir} holds a cache built with other settings ({', '.join(differ)} "
-                f"differ: {[existing.get(k) for k in differ]} vs {[meta[k] for k in differ]}); "
-                "use another --out folder or delete it"
+                f"{out_dir} holds a cache built with other settings (cache vs now: "
+                f"{'; '.join(differ)}); use another --out folder or delete it"
             )
         return
     write_json(meta_path, meta)
@@ -178,12 +217,26 @@ def _mmap_npz_member(path: Path, archive: zipfile.ZipFile, name: str) -> np.ndar
 
 
 def read_shard(path: Path, mmap: bool = True) -> dict[str, np.ndarray]:
-    """Every member of a shard; with ``mmap`` the frame members are memory-mapped."""
+    """Every member of a shard; with ``mmap`` the frame members are memory-mapped. A shard that
+    cannot be read (cut short, damaged) is a `CorruptFileError` naming it and what to do."""
+    try:
+        return _read_shard(path, mmap)
+    except CorruptFileError:
+        raise
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, ValueError) as err:
+        raise CorruptFileError(path, f"{type(err).__name__}: {err}", REBUILD_SHARD) from err
+
+
+REBUILD_SHARD = "delete it and re-run `drp extract` on its videos to rebuild it"
+
+
+def _read_shard(path: Path, mmap: bool) -> dict[str, np.ndarray]:
     with zipfile.ZipFile(path) as archive:
         names = {n.removesuffix(".npy") for n in archive.namelist()}
         missing = [m for m in SHARD_MEMBERS if m not in names]
         if missing:
-            raise ValueError(f"{path} is not an atomic-action shard: missing {missing}")
+            raise CorruptFileError(path, f"not an atomic-action shard: missing {missing}",
+                                   REBUILD_SHARD)
         arrays: dict[str, np.ndarray] = {}
         if mmap:
             for key in FRAME_KEYS:
@@ -200,11 +253,15 @@ def read_shard(path: Path, mmap: bool = True) -> dict[str, np.ndarray]:
 def read_cache_config(cache_dir: str | Path) -> AtomicConfig:
     """The :class:`AtomicConfig` a cache folder was built with (from its ``meta.json``)."""
     meta_path = Path(cache_dir) / META_FILE
-    if not meta_path.is_file():
-        raise ValueError(f"{cache_dir} is not an atomic-action cache: no {META_FILE}")
-    stored = json.loads(meta_path.read_text())["atomic_config"]
+    stored = read_meta(cache_dir)["atomic_config"]
+    if not isinstance(stored, dict):
+        raise ValueError(f"{meta_path}: atomic_config is not a dict but {stored!r}; {REBUILD}")
     known = {f.name for f in dataclasses.fields(AtomicConfig)}
-    return AtomicConfig(**{k: v for k, v in stored.items() if k in known})
+    try:
+        return AtomicConfig(**{k: v for k, v in stored.items() if k in known})
+    except ValueError as err:
+        raise ValueError(f"{meta_path}: {err}; {REBUILD}") from err
+
 
 def is_cache(path: Path) -> bool:
     """Whether ``path`` is a cache folder (it holds ``meta.json``)."""

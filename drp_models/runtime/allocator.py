@@ -3,8 +3,8 @@
 glibc serves large blocks (above a threshold that adapts up to 32 MiB) with fresh ``mmap``
 calls and hands freed memory at the top of its heap back to the system. A CPU update allocates
 and frees many large temporaries (activations, gradients, casts), so every one of them is
-page-faulted in again on each update: some 15,000 faults a small-preset pre-training step,
-which cost more than a tenth of the step on a virtual machine (docs/speed.md).
+page-faulted in again on each update: thousands of page faults a step, a measurable part of
+the step's time (docs/speed.md has the counts).
 :func:`keep_freed_memory` tells the allocator to keep freed memory for reuse instead; the
 process's resident memory then stays at its peak.
 """

@@ -16,7 +16,9 @@ its reader as a one-line :class:`CorruptFileError` naming it. Errors of writing 
 become a one-line :class:`FileWriteError` (an ``OSError``):
 
 - a full disk or quota: ``no space left on DEVICE while writing FILE``;
-- a read-only or not writable folder: ``cannot write in FOLDER: read-only file system``.
+- a read-only or not writable folder: ``cannot write in FOLDER: read-only file system``;
+- a folder to make that is a file or lies under one (`ensure_folder`): ``PATH is a file, not a
+  folder`` (the wording of :mod:`drp_envs.output_paths`).
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
+from drp_envs.output_paths import folder_problem
+
 _TEMP_NAME = re.compile(r"^\.(?P<stem>.+)\.tmp-(?P<pid>\d+)(?P<suffix>\.[^.]*)?$")
 _UNOWNED_TEMP = re.compile(r"^\.?.+\.tmp$")  # temporaries of older versions: no pid in the name
 _NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
@@ -37,11 +41,12 @@ _NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)
 
 class CorruptFileError(ValueError):
     """A file the project wrote cannot be read back (cut short, zero bytes, overwritten); ``path``
-    is the bad file and ``str()`` one line naming it."""
+    is the bad file and ``str()`` one line naming it, then ``advice`` (what to do) if given."""
 
-    def __init__(self, path: str | Path, problem: str) -> None:
-        self.path, self.problem = Path(path), problem
-        super().__init__(f"{self.path} is unreadable ({problem})")
+    def __init__(self, path: str | Path, problem: str, advice: str = "") -> None:
+        self.path, self.problem, self.advice = Path(path), problem, advice
+        super().__init__(f"{self.path} is unreadable ({problem})" + (f"; {advice}" if advice
+                                                                      else ""))
 
 
 class FileWriteError(OSError):
@@ -101,11 +106,15 @@ def as_write_error(err: OSError, path: str | Path) -> OSError:
 
 
 def ensure_folder(folder: str | Path) -> Path:
-    """``mkdir -p folder``, with a one-line error naming the folder when it cannot be made."""
+    """``mkdir -p folder``, with a one-line `FileWriteError` naming the folder when it cannot be
+    made: a full disk, a read-only place, or a path that is a file or lies under one."""
     folder = Path(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as err:
+        problem = folder_problem(folder) if err.errno in (errno.EEXIST, errno.ENOTDIR) else None
+        if problem is not None:
+            raise FileWriteError(err.errno, problem, str(folder)) from err
         raise as_write_error(err, folder) from err
     return folder
 

@@ -1,6 +1,8 @@
 """How a ``drp`` command reports what the user can act on: one ``drp <command>: error: ...`` line
 on stderr and exit code 2 instead of a traceback; a run stopped by a signal exits with 128 + the
-signal number; warnings print as one ``drp: warning: ...`` line each.
+signal number; warnings print as one ``drp: warning: ...`` line each; a usage error that
+argparse finds (a missing option, a value of the wrong type) is one line too
+(:class:`CommandParser`).
 
 The errors that count, wherever they are raised: a run folder held by another process
 (`RunLockedError`), a file that cannot be read back (`CorruptFileError`), and a write that failed
@@ -11,13 +13,14 @@ arguments and reports a bad one the same way (a ``ValueError`` before any work s
 
 from __future__ import annotations
 
+import argparse
 import errno
 import sys
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from drp_models.runtime.atomic_write import CorruptFileError, FileWriteError, as_write_error
 from drp_models.runtime.run_lock import RunLockedError
@@ -36,9 +39,20 @@ def user_error_message(err: BaseException) -> str | None:
     return None
 
 
+class CommandParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line, ``<prog>: error: <message> (see
+    <prog> --help)``, with exit code 2 (argparse prints the whole usage first). Its subcommand
+    parsers are of this class too."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {' '.join(message.split())} (see "
+                              f"{self.prog} --help)\n")
+
+
 def report(command: str, message: str) -> int:
-    """Print ``drp <command>: error: <message>`` on stderr; returns the exit code 2."""
-    print(f"drp {command}: error: {message}", file=sys.stderr)
+    """Print ``drp <command>: error: <message>`` on stderr, on one line; returns the exit code
+    2."""
+    print(f"drp {command}: error: {' '.join(str(message).split())}", file=sys.stderr)
     return EXIT_USAGE
 
 

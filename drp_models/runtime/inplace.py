@@ -13,9 +13,9 @@ the input as well: one activation kept for backward in place of two, and a backw
 that computes no exponential.
 
 The function is the same. In float32 the gradients agree to rounding; under bf16 autocast the
-output the derivative is read from is rounded to bf16, which moves the small preset's gradients
-by 1e-4 to 4e-4 of their norm, a twentieth to a fiftieth of what bf16 itself moves them
-(docs/speed.md).
+output the derivative is read from is rounded to bf16, which moves the gradients by a small
+fraction of what bf16 itself moves them (tests/test_inplace_activations.py holds both;
+docs/speed.md has the figures).
 """
 
 from __future__ import annotations
