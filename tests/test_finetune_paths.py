@@ -1,6 +1,9 @@
 """Fine-tuning paths that learning depends on: one a^agg for acting and training, the prefill
 hand-off, which parameters L_action trains (z_grad), and return normalisation."""
 
+from contextlib import nullcontext
+
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -11,8 +14,11 @@ from agents.config import FinetuneConfig
 from agents.replay import ReplayBuffer
 from agents.variants import get_variant
 from agents.world_model import WorldModel
+from drp_envs.atomic import TokenSpec
 from drp_models.config import get_preset
 from drp_models.model import DRPModel
+from drp_models.pretrained import load_pretrained
+from drp_models.runtime.device import autocast
 
 KEYS = ("atomic_flow", "atomic_coords", "atomic_mask")
 
@@ -77,6 +83,74 @@ def test_acting_and_training_give_the_same_a_agg(drp_wm):
                                rtol=0)
 
 
+@pytest.fixture(scope="module")
+def acted_on_walker():
+    """The shipped DRP model under a world model; 40 steps of DRP/WalkerRun-v0 (9-step
+    episodes, random actions) written to a real replay, and the a^agg the acting side computed
+    from the env's own float observations at each step, in the order of the replay writes (the
+    reward field carries that index, so a sampled window says which steps it holds)."""
+    torch.manual_seed(0)
+    model = load_pretrained("drp-small-sim", device="cpu")
+    cfg = FinetuneConfig.for_env("DRP/WalkerRun-v0", "tiny", agg_window=4)
+    env = gym.make("DRP/WalkerRun-v0", max_episode_steps=9,
+                   **TokenSpec.from_model(model.config).env_kwargs())
+    a = env.action_space.shape[0]
+    wm = WorldModel(cfg, get_variant("drp"), a, model, seed=0)
+    replay = ReplayBuffer(1000, env.observation_space, a, seq_len=6, seed=0, context=wm.context)
+    windows, acted = BlockWindows(1, cfg.agg_window), []
+
+    def store(obs, action, first, terminal):
+        replay.add(obs, action, float(len(acted)), first, terminal)
+        with torch.no_grad():  # as filter_step: the observation as a batch of one env
+            step = wm.to_torch({k: v[None] for k, v in obs.items()})
+            acted.append(wm.online_aggregate(windows, step, torch.tensor([first]))[0])
+
+    rng, episode = np.random.default_rng(0), 0
+    obs, _ = env.reset(seed=episode)
+    store(obs, np.zeros(a, np.float32), True, False)
+    while len(acted) < 40:
+        action = rng.uniform(-1, 1, a).astype(np.float32)
+        obs, _, terminated, truncated, _ = env.step(action)
+        store(obs, action, False, bool(terminated))
+        if terminated or truncated:
+            episode += 1
+            obs, _ = env.reset(seed=episode)
+            store(obs, np.zeros(a, np.float32), True, False)
+    env.close()
+    return wm, replay, torch.stack(acted)
+
+
+# The replay keeps flow as int8 codes of each patch (error <= max|u_k| / 254 a value) and the
+# coordinates as float16 (2^-11 relative); bf16 rounds the inputs of each product to 2^-9.
+# 2 % of |a^agg| is five quantisation steps of the flow; a step off in time or a block cut in
+# the wrong place moves a^agg by far more (asserted below).
+AGG_STORAGE_RTOL = 0.02
+
+
+@pytest.mark.parametrize("precision", ["configured", "bf16"])
+def test_a_agg_from_the_replay_matches_acting(acted_on_walker, precision):
+    """a^agg of the training path, on windows sampled from the real replay (int8 flow, float16
+    coordinates, bool mask) under the training autocast (``configured``: what
+    ``WorldModel.losses`` uses here; ``bf16``: what it uses on CUDA and bf16 CPUs), is the a^agg
+    the acting side computed from the env's float observations, within the storage precision."""
+    wm, replay, acted = acted_on_walker
+    cfg = wm.config
+    gap = (acted[1:] - acted[:-1]).norm(dim=-1) / acted[1:].norm(dim=-1)
+    assert float(gap.median()) > 10 * AGG_STORAGE_RTOL  # the tolerance can tell steps apart
+    batch = replay.sample(48)
+    first = batch["is_first"][:, replay.context:]
+    assert first[:, 1:].any() and (batch["episode_step"][:, replay.context] % 4 != 0).any()
+    if precision == "bf16":
+        region = torch.autocast("cpu", dtype=torch.bfloat16)
+    else:
+        region = autocast(wm.device, cpu=cfg.cpu_bf16_world_model) if cfg.amp else nullcontext()
+    with torch.no_grad(), region:
+        trained = wm.aggregate(wm.to_torch(batch), replay.context).float()
+    want = acted[torch.as_tensor(batch["reward"][:, replay.context:]).long()]
+    error = (trained - want).norm(dim=-1) / want.norm(dim=-1)
+    assert float(error.max()) < AGG_STORAGE_RTOL, float(error.max())
+
+
 def test_replay_counts_episode_steps_and_returns_context():
     from gymnasium import spaces
 
@@ -94,35 +168,61 @@ def test_replay_counts_episode_steps_and_returns_context():
     np.testing.assert_array_equal(batch["episode_step"], expected)
 
 
-def test_prefill_hands_over_to_the_filter_at_an_episode_start(small_pretrained):
-    """The filter's first step with is_first=True is a real episode start, and the actor acts
-    only from there on (the prefill ends mid-episode here: 10 % 7 != 0)."""
+def test_prefill_hands_over_to_the_actor_at_an_episode_start(small_pretrained):
+    """During the prefill no action comes from the actor; after it each env acts at random
+    until its next episode starts and with the actor from that episode's first step on. The
+    filter is fed what the env did: is_first exactly at the env's reset observations, with a
+    zero previous action there and the action the env took everywhere else.
+
+    Here the prefill (10 env steps) ends in the middle of the second 7-step episode."""
     from agents.finetuner import Finetuner
 
+    prefill, length = 10, 7
     ft = Finetuner.from_env("DRP/Reach-v0", pretrained=str(small_pretrained), preset="tiny",
-                            seed=0, prefill=10, episode_steps=7, warmup_updates=0,
+                            seed=0, prefill=prefill, episode_steps=length, warmup_updates=0,
                             train_every=1000, eval_every=10_000, checkpoint_every=10_000,
                             intrinsic_weight=0.0, seq_len=4, agg_window=4)
-    calls = []
-    real = ft.world_model.filter_step
+    stored, acts = [], []  # every replay write in order; every call of the actor
+    add, act = ft.replay.add, ft.act
 
-    def spy(state, obs, prev_action, is_first):
-        latest = ft.replay._fields["episode_step"].gather(
-            np.array([(ft.replay._pos[0] - 1) % ft.replay.env_capacity]))[0]
-        calls.append((bool(is_first[0]), int(latest)))
-        return real(state, obs, prev_action, is_first)
+    def record_add(obs, action, reward, is_first, is_terminal, env_index=0):
+        stored.append((obs["pixels"].copy(), np.asarray(action, np.float32).copy(),
+                       bool(is_first)))
+        add(obs, action, reward, is_first, is_terminal, env_index=env_index)
 
-    ft.world_model.filter_step = spy
+    def record_act(state, obs, sample=False):
+        seen = (len(stored), obs["pixels"][0].copy(), bool(state.is_first[0]),
+                state.prev_action[0].numpy().copy())
+        action = act(state, obs, sample=sample)
+        acts.append((*seen, action[0].copy()))
+        return action
+
+    ft.replay.add, ft.act = record_add, record_act
     try:
         ft.train(25, progress=False)
     finally:
         ft.close()
-    assert calls, "the filter never ran"
-    firsts = [step for first, step in calls if first]
-    assert firsts and all(step == 0 for step in firsts)
-    # between the prefill's end (step 10, episode step 3) and the next reset the env is
-    # off-policy; the filter's first reset is that next episode start
-    assert calls[0] == (False, 3) and firsts[0] == 0
+    # stored[0] is the first reset; stored[j] the result of vector step j (its action a_{j-1}
+    # is stored there, zeros where the step was an autoreset, which takes no action)
+    firsts = [j for j, (_, _, first) in enumerate(stored) if first]
+    assert firsts == list(range(0, len(stored), length + 1))  # every `length` steps + reset
+    # the actor is asked at every vector step made once `prefill` env steps were taken
+    env_steps = np.cumsum([0] + [not first for _, _, first in stored[1:]])
+    acting = [j for j in range(1, len(stored)) if env_steps[j - 1] >= prefill]
+    assert [j for j, *_ in acts] == acting
+    handover = next(j for j in acting if stored[j - 1][2])  # the first episode start after
+    assert handover == 2 * (length + 1) + 1 > acting[0]  # ... the prefill, not its end
+    for j, pixels, is_first, prev_action, action in acts:
+        decided_on, taken, _ = stored[j - 1], stored[j][1], stored[j][2]
+        np.testing.assert_array_equal(pixels, decided_on[0])  # the latest observation
+        assert is_first == decided_on[2]  # a real episode start, and only there
+        np.testing.assert_array_equal(prev_action, 0.0 if is_first else decided_on[1])
+        if stored[j][2]:  # an autoreset step: its action is ignored
+            continue
+        if j >= handover:
+            np.testing.assert_array_equal(taken, action)
+        else:  # still random: the actor's action is not the one taken
+            assert not np.allclose(taken, action)
 
 
 def _grads(module):
@@ -135,7 +235,7 @@ def test_z_grad_decides_whether_l_action_trains_the_pretrained_stack(z_grad):
     cfg = FinetuneConfig.for_env("DRP/WalkerRun-v0", "tiny", z_grad=z_grad, agg_window=4)
     assert cfg.use_image_embed  # DMCR: the image embedding path is exercised too
     wm = WorldModel(cfg, get_variant("drp"), 6, DRPModel(get_preset("small")), seed=0)
-    from tests.test_world_model import make_batch
+    from test_world_model import make_batch
 
     batch = make_batch(a=6, t=5, seed=3)
     losses, _, _ = wm.losses(batch)

@@ -2,6 +2,7 @@
 from which weights, trains what it says with which loss; bad input fails before training."""
 
 import dataclasses
+import json
 
 import gymnasium as gym
 import numpy as np
@@ -13,7 +14,7 @@ from agents.config import FinetuneConfig
 from agents.finetuner import Finetuner
 from agents.variants import VARIANTS, check_pretrained_config, get_variant
 from agents.world_model import WorldModel
-from drp_models.config import get_preset
+from drp_models.config import apply_ablation, get_preset
 from drp_models.context import ContextDecoder
 from drp_models.model import DRPModel
 from drp_models.networks import ConvDecoder, ConvEncoder
@@ -22,13 +23,23 @@ from drp_models.pretrained import save_pretrained
 TINY = dict(horizon=2, seq_len=3, agg_window=3)
 
 
+# The `drp pretrain --ablation ...` switches each variant's bundle is pre-trained with
+# (docs/variants.md): written here, not read from the variant, so that the variant's config check
+# is held to what pre-training makes. no-dyn's bundle differs by its schedule, not its config.
+PRETRAIN_ABLATIONS = {
+    "drp": (), "no-pre": (), "no-dyn": (), "mlp-adapter": (),
+    "apv": ("action-free",), "ipv": ("action-free", "context"),
+    "no-coord-emb": ("no-coord-emb",), "no-temp-emb": ("no-temp-emb",),
+    "no-intra": ("no-intra",), "no-inter": ("no-inter",), "global-flow": ("global-flow",),
+}
+
+
 def model_config_for(name: str):
-    """A small-preset ModelConfig with the switches variant ``name`` needs."""
-    variant = get_variant(name)
+    """The small-preset ModelConfig that pre-training makes for variant ``name``'s bundle."""
     cfg = get_preset("small")
-    dae = dataclasses.replace(cfg.dae, **variant.dae_switches)
-    return dataclasses.replace(cfg, dae=dae, action_source=variant.action_source,
-                               context=variant.context)
+    for ablation in PRETRAIN_ABLATIONS[name]:
+        cfg = apply_ablation(cfg, ablation)
+    return cfg
 
 
 def make_batch(k: int, b=2, t=3, a=4, seed=0):
@@ -87,11 +98,16 @@ def test_every_variant_trains_what_it_says(name):
     reach = _grads_of(wm, losses["action"])
     assert reach["asdm"] and reach["reward"]
     if variant.has_stack:
-        # L_action reaches the stack exactly where z_grad is "stack" (the default; APV / IPV
-        # keep it whatever the config says)
-        assert reach["stack_rssm"] == (wm.z_grad == "stack")
-        detached = build(name, z_grad="detached")
-        assert detached.z_grad == ("stack" if name in ("apv", "ipv") else "detached")
+        # L_action's gradient reaches the stack under the ASDM (its image encoder, its RSSM and,
+        # through a^agg, the DAE) with z_grad="stack" and none of it with "detached"; APV / IPV
+        # train their stack with L_action whatever the config says (as published)
+        for z_grad in ("stack", "detached"):
+            other = build(name, z_grad=z_grad)
+            reach_z = _grads_of(other, other.losses(make_batch(k))[0]["action"])
+            want = z_grad == "stack" or name in ("apv", "ipv")
+            assert reach_z["stack_rssm"] == want and reach_z["encoder"] == want
+            assert reach_z["dae"] == (want and variant.uses_dae)
+            assert reach_z["asdm"] and reach_z["reward"]
     if "dyn" in losses:
         reach = _grads_of(wm, losses["dyn"])
         assert reach["stack_rssm"] and reach["encoder"] and not reach["asdm"]
@@ -130,11 +146,24 @@ def test_every_variant_trains_what_it_says(name):
 
 
 def test_mlp_projection_and_adapter_share_their_output_head():
-    """The MLP projection ablation changes the adapter only: both end in LayerNorm + ELU."""
+    """The MLP projection ablation changes the adapter only: every other part of the world
+    model has the same parameter names and shapes (the pre-trained stack the same values), the
+    bridges have the same output width, and both end in LayerNorm + ELU."""
     feat = torch.randn(5, 200 + 16 * 16)
+    models = {name: build(name) for name in ("drp", "mlp-adapter")}
+    states = {name: wm.state_dict() for name, wm in models.items()}
+    rest = {name: {k: tuple(v.shape) for k, v in state.items() if not k.startswith("bridge.")}
+            for name, state in states.items()}
+    assert rest["drp"] == rest["mlp-adapter"]
+    assert all(torch.equal(states["drp"][k], states["mlp-adapter"][k])
+               for k in rest["drp"] if k.startswith("pretrained."))
+    bridge_keys = [{k for k in state if k.startswith("bridge.")} for state in states.values()]
+    assert bridge_keys[0] != bridge_keys[1]
+    assert type(models["drp"].bridge) is Adapter
+    assert type(models["mlp-adapter"].bridge) is MLPProjection
     outs = []
-    for name in ("drp", "mlp-adapter"):
-        bridge = build(name).bridge
+    for wm in models.values():
+        bridge = wm.bridge
         assert isinstance(bridge.out_norm, torch.nn.LayerNorm)
         with torch.no_grad():
             out = bridge(feat)
@@ -145,7 +174,7 @@ def test_mlp_projection_and_adapter_share_their_output_head():
         torch.testing.assert_close(pre.mean(-1), torch.zeros(5), atol=1e-4, rtol=0)
         torch.testing.assert_close(pre.std(-1, unbiased=False), torch.ones(5), atol=1e-3,
                                    rtol=0)
-    assert not torch.allclose(outs[0], outs[1])
+    assert outs[0].shape == outs[1].shape
 
 
 def test_apv_freezes_its_stack_in_warm_up_on_meta_world_only():
@@ -215,6 +244,69 @@ def test_config_mismatch_messages():
         check_pretrained_config(get_variant("no-coord-emb"), get_preset("small"))
     with pytest.raises(ValueError, match="dae.use_inter is False"):
         check_pretrained_config(get_variant("drp"), model_config_for("no-inter"))
+
+
+def test_each_pretrained_config_fits_exactly_the_variants_pretrained_so():
+    """The config one pre-training command makes is accepted by the variants whose bundle that
+    command makes, and refused (naming the variant) by every other variant with a stack."""
+    stacked = [name for name, v in VARIANTS.items() if v.has_stack]
+    assert set(PRETRAIN_ABLATIONS) == set(stacked)  # a new variant says how it is pre-trained
+    for bundle in stacked:
+        config = model_config_for(bundle)
+        for name in stacked:
+            if PRETRAIN_ABLATIONS[name] == PRETRAIN_ABLATIONS[bundle]:
+                check_pretrained_config(get_variant(name), config)
+            else:
+                with pytest.raises(ValueError, match=f"does not match variant '{name}'"):
+                    check_pretrained_config(get_variant(name), config)
+
+
+def test_schedule_is_checked_only_where_known_and_needed():
+    """``schedule=None`` (the bundle records none) is not refused for its schedule, and every
+    other check still runs; a known schedule is held to the variant's (no-dyn: "deconstruct");
+    a variant that needs none takes any."""
+    no_dyn, drp = get_variant("no-dyn"), get_variant("drp")
+    config = model_config_for("no-dyn")
+    for schedule in (None, "deconstruct"):
+        check_pretrained_config(no_dyn, config, schedule=schedule)
+    with pytest.raises(ValueError, match="schedule 'sequential', the variant needs "
+                       "'deconstruct'"):
+        check_pretrained_config(no_dyn, config, schedule="sequential")
+    for schedule in (None, "sequential", "deconstruct"):
+        check_pretrained_config(drp, config, schedule=schedule)
+    with pytest.raises(ValueError, match="dae.use_inter is False") as err:
+        check_pretrained_config(no_dyn, model_config_for("no-inter"), schedule=None)
+    assert "schedule" not in str(err.value).split(". Pre-train")[0]
+
+
+@pytest.mark.parametrize("extra", [{}, {"pretrain": {"steps": 10}}],
+                         ids=["no-record", "record-without-schedule"])
+def test_bundle_without_a_schedule_loads(tmp_path, extra):
+    """A bundle whose config.json records no pre-training schedule (written by save_pretrained
+    without one, or by a pre-training that did not record it) is taken by the variant that needs
+    one (no-dyn: its DAE loaded, a new latent dynamics model) as well as by drp; its config is
+    still checked."""
+    torch.manual_seed(3)
+    model = DRPModel(model_config_for("no-dyn"))
+    folder = save_pretrained(model, tmp_path / "bundle", extra=extra)
+    assert "schedule" not in json.dumps(json.loads((folder / "config.json").read_text())["extra"])
+    common = dict(preset="tiny", seed=0, seq_len=3, agg_window=3)
+
+    def same(a, b):
+        return all(torch.equal(x.cpu(), y.cpu()) for x, y in
+                   zip(a.parameters(), b.parameters(), strict=True))
+
+    for name, dynamics_kept in (("no-dyn", False), ("drp", True)):
+        ft = Finetuner.from_env("DRP/Reach-v0", pretrained=folder, variant=name, **common)
+        try:
+            pre = ft.world_model.pretrained
+            assert pre.pretrained_info.schedule is None
+            assert same(pre.mae, model.mae)
+            assert same(pre.dynamics, model.dynamics) == dynamics_kept
+        finally:
+            ft.close()
+    with pytest.raises(ValueError, match="does not match variant 'no-inter'"):
+        Finetuner.from_env("DRP/Reach-v0", pretrained=folder, variant="no-inter", **common)
 
 
 def test_incompatible_or_foreign_checkpoint_fails_before_training(small_pretrained, tmp_path):

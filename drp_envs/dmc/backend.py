@@ -29,6 +29,7 @@ from drp_envs.dmc.randomizer import VisualRandomizer
 from drp_envs.ground_truth import BodyPoses, CameraView, SceneGeometry
 from drp_envs.image_size import check_image_size
 from drp_envs.processes import claim_gl
+from drp_envs.rendering import renders_through_dm_control
 
 SIM_STEPS_PER_EPISODE = 1000  # DMCR episodes: 1000 simulator steps (Sec. 10.2.1)
 DEFAULT_ACTION_REPEAT = 2  # DMCR action repeat (Sec. 10.2.1): 500 agent steps per episode
@@ -422,6 +423,7 @@ class DMCBackend:
     def reset(self, seed: int) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
         """New episode from ``seed``: look, initial state and every later frame follow from it."""
         seed = int(seed)
+        renders_through_dm_control(self)  # closed at exit while the EGL display is alive
         visual = self.randomizer.apply(seed)
         # dm_control tasks draw their initial state from task._random (a RandomState).
         self.env.task._random = np.random.RandomState(seed % 2**32)
