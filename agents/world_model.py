@@ -33,6 +33,7 @@ Choices (documented deviations / details the paper leaves open):
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Any
 
@@ -65,6 +66,23 @@ class FilterState:
     z: RSSMState | None
     s: RSSMState
     windows: BlockWindows | None
+
+
+def stack_decoder_copy(dynamics: nn.Module, feature_dim: int
+                      ) -> tuple[nn.Module, nn.Module | None]:
+    """The ASDM's decoder p(o_t | s_t, c) as Algorithm 2 line 1 loads it: a copy of the latent
+    dynamics model's image decoder (and of its context encoder, where it was pre-trained with
+    IPV's context; a bundle without one gives a decoder without context). The copy is the
+    ASDM's own: Eq. 9 trains it, while Eq. 8 goes on training the original on z_t. Where the
+    ASDM's feature width differs from the pre-trained RSSM's, the decoder's first linear layer
+    (feature -> the first map) is new and every convolution is reused."""
+    decoder = copy.deepcopy(dynamics.decoder)
+    context_encoder = copy.deepcopy(dynamics.context_encoder)
+    if decoder.feature_dim != feature_dim:
+        old = decoder.linear
+        decoder.linear = nn.Linear(feature_dim, old.out_features, device=old.weight.device)
+        decoder.feature_dim = feature_dim
+    return decoder, context_encoder
 
 
 def _identity_bridge(dim: int) -> nn.Module:
@@ -150,6 +168,9 @@ class WorldModel(nn.Module):
                     "the model's)")
             self.decoder: nn.Module = dynamics.decoder
             self.context_encoder: nn.Module | None = dynamics.context_encoder
+        elif config.decoder_init == "pretrained" and self.pretrained is not None:
+            self.decoder, self.context_encoder = stack_decoder_copy(
+                self.pretrained.dynamics, self.rssm.feature_dim)
         else:
             self.context_encoder = ContextEncoder(self.image_cfg)
             self.decoder = ContextDecoder(self.rssm.feature_dim, self.image_cfg,

@@ -186,3 +186,61 @@ def test_scratch_world_model_loss_goes_down():
     for _ in range(15):
         last = wm.train_step(batch)[0]
     assert last["wm/loss_action"] - const < 0.7 * (first["wm/loss_action"] - const)
+
+
+def _decoder_world_model(preset: str, variant: str = "drp", context: bool = False):
+    torch.manual_seed(0)
+    model_cfg = get_preset("small")
+    if context:
+        import dataclasses
+
+        model_cfg = dataclasses.replace(model_cfg, context=True)
+    pretrained = DRPModel(model_cfg)
+    cfg = FinetuneConfig.for_env("DRP/Reach-v0", preset, decoder_init="pretrained")
+    return WorldModel(cfg, get_variant(variant), 4, pretrained, seed=0)
+
+
+def test_decoder_init_pretrained_starts_the_asdm_decoder_from_a_copy_of_the_stacks():
+    """Algorithm 2 line 1: the ASDM's p(o | s, c) starts as the pre-trained decoder, a copy
+    (Eq. 9 trains it, Eq. 8 the original): equal values, separate tensors."""
+    wm = _decoder_world_model("small")  # the ASDM's feature has the pre-trained RSSM's width
+    original = wm.pretrained.dynamics.decoder
+    assert type(wm.decoder) is type(original) and wm.context_encoder is None
+    for (name, mine), theirs in zip(wm.decoder.state_dict().items(),
+                                    original.state_dict().values(), strict=True):
+        assert torch.equal(mine, theirs), name
+        assert mine.data_ptr() != theirs.data_ptr(), name
+    owned = {id(p) for p in wm.asdm_parameters()}
+    assert all(id(p) in owned for p in wm.decoder.parameters())
+    assert not any(id(p) in owned for p in original.parameters())
+    wm.train_step(make_batch(t=26))
+    assert any(not torch.equal(a, b) for a, b in zip(wm.decoder.state_dict().values(),
+                                                     original.state_dict().values(),
+                                                     strict=True))
+
+
+def test_decoder_init_pretrained_gives_a_new_first_layer_where_the_widths_differ():
+    wm = _decoder_world_model("tiny")  # ASDM feature 16 + 4 x 4 against the bundle's 456
+    original = wm.pretrained.dynamics.decoder
+    assert wm.decoder.linear.in_features == wm.rssm.feature_dim != original.feature_dim
+    assert torch.equal(wm.decoder.net[-1].weight, original.net[-1].weight)
+    recon = wm.decoder(torch.zeros(2, 3, wm.rssm.feature_dim))
+    assert recon.shape == (2, 3, 64, 64, 3)
+
+
+def test_decoder_init_pretrained_copies_a_context_decoder_with_its_encoder():
+    wm = _decoder_world_model("small", variant="no-pre", context=True)
+    assert isinstance(wm.decoder, ContextDecoder) and isinstance(wm.context_encoder,
+                                                                  ContextEncoder)
+    assert wm.context_encoder is not wm.pretrained.dynamics.context_encoder
+
+
+def test_decoder_init_fresh_builds_a_new_context_decoder():
+    torch.manual_seed(0)
+    cfg = FinetuneConfig.for_env("DRP/Reach-v0", "small")
+    assert cfg.decoder_init == "fresh"
+    wm = WorldModel(cfg, get_variant("drp"), 4, DRPModel(get_preset("small")), seed=0)
+    assert isinstance(wm.decoder, ContextDecoder) and isinstance(wm.context_encoder,
+                                                                  ContextEncoder)
+    with pytest.raises(ValueError, match="decoder_init"):
+        FinetuneConfig.for_env("DRP/Reach-v0", "small", decoder_init="pre-trained")
