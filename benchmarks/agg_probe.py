@@ -50,6 +50,7 @@ if str(ROOT) not in sys.path:
 
 import drp_envs  # noqa: E402,F401  (registers the DRP/* ids)
 from agents.aggregation import episode_blocks  # noqa: E402
+from benchmarks.probing import ridge_r2  # noqa: E402
 from drp_envs.atomic import ATOMIC_KEYS  # noqa: E402
 from drp_models import DRPModel, load_pretrained  # noqa: E402
 
@@ -122,23 +123,6 @@ def lagged(episodes: list[dict], features: dict[int, np.ndarray], lag: int,
         xs.append(np.concatenate([f[c:c + n] for c in cols], axis=1))
         ys.append(a[:n])
     return np.concatenate(xs), np.concatenate(ys)
-
-
-def ridge_r2(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray,
-             alpha: float) -> float:
-    """Held-out R^2 of a ridge regression (features standardised on the training split),
-    averaged over the action's dimensions."""
-    mu, sd = x_train.mean(0), x_train.std(0) + 1e-8
-    a, b = (x_train - mu) / sd, (x_test - mu) / sd
-    a = np.concatenate([a, np.ones((len(a), 1))], 1)
-    b = np.concatenate([b, np.ones((len(b), 1))], 1)
-    reg = alpha * np.eye(a.shape[1])
-    reg[-1, -1] = 0.0
-    w = np.linalg.solve(a.T @ a + reg, a.T @ y_train)
-    pred = b @ w
-    ss_res = ((y_test - pred) ** 2).sum(0)
-    ss_tot = ((y_test - y_test.mean(0)) ** 2).sum(0)
-    return float(np.mean(1.0 - ss_res / np.maximum(ss_tot, 1e-12)))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,6 +7,11 @@ the same evaluation episodes: the final evaluation of seed s uses the episode se
 those episodes. The score is the success rate on Meta-World (an episode succeeds if any step
 does) and the mean return on DMCR; both are printed.
 
+Reported as the field does (Agarwal et al., 2021): per task and variant, the interquartile mean
+(IQM) over seeds of the final score and of the evaluation curve's area (its mean over the env
+steps), each with a 95% stratified bootstrap confidence interval from ``rliable``, beside the
+per-seed scores; 5 seeds by default, 20 final evaluation episodes.
+
 Output (``--logdir``, default runs/learning): one run folder per (task, variant, seed),
 ``results.json`` (every number below), ``results.md`` (the tables) and ``<task>.png`` (the
 evaluation curves: mean over seeds with a min-max band per variant, the random policy as a
@@ -212,6 +217,77 @@ def summarize(task: str, runs: list[dict], randoms: dict[int, dict]) -> tuple[st
     return "\n".join(rows), numbers
 
 
+BOOTSTRAP_REPS = 50_000  # rliable's default for its interval estimates
+
+
+def curve_area(args: argparse.Namespace, task: str, variant: str, seed: int, metric: str
+               ) -> float | None:
+    """The area under a run's evaluation curve divided by its span of env steps (a mean score
+    over training: 1.0 for a run at success rate 1 from its first evaluation); None without
+    two evaluations."""
+    from agents.plotting import run_curve
+
+    x, y = run_curve(run_dir(args, task, variant, seed), metric)
+    if len(x) < 2:
+        return None
+    return float(np.sum((y[1:] + y[:-1]) / 2 * np.diff(x)) / (x[-1] - x[0]))
+
+
+def interval_table(args: argparse.Namespace, task: str, runs: list[dict],
+                   randoms: dict[int, dict], reps: int = BOOTSTRAP_REPS) -> tuple[str, dict]:
+    """Per variant the interquartile mean of the final score and of the curve's area over
+    seeds, each with a 95% stratified bootstrap confidence interval (``rliable``), beside the
+    per-seed scores. The score is the success rate on Meta-World, the mean return on DMCR."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    metaworld = any(r.get("success_rate") is not None for r in runs)
+    score_key, metric = (("success_rate", "eval/success_rate") if metaworld
+                         else ("return", "eval/return"))
+
+    def score(r: dict) -> float:
+        return float(r.get("success_rate") or 0.0) if metaworld else float(np.mean(r["returns"]))
+
+    groups: dict[str, list[dict]] = {}
+    for r in sorted(runs, key=lambda r: r["seed"]):
+        groups.setdefault(r["variant"], []).append(r)
+    finals = {v: np.array([[score(r)] for r in rs]) for v, rs in groups.items()}
+    finals["random policy"] = np.array([[score(randoms[s])] for s in sorted(randoms)])
+    areas = {}
+    for v, rs in groups.items():
+        vals = [curve_area(args, task, v, r["seed"], metric) for r in rs]
+        if all(a is not None for a in vals):
+            areas[v] = np.array([[a] for a in vals])
+
+    def iqm(x: np.ndarray) -> np.ndarray:
+        return np.array([metrics.aggregate_iqm(x)])
+
+    estimates = {}
+    for name, table in (("final", finals), ("area", areas)):
+        if table:
+            point, ci = rly.get_interval_estimates(table, iqm, reps=reps)
+            estimates[name] = {v: (float(point[v][0]), float(ci[v][0][0]), float(ci[v][1][0]))
+                               for v in table}
+    header = (f"| variant | seeds | final {score_key}: IQM [95% CI] | per seed | "
+              f"curve area: IQM [95% CI] |")
+    rows = [header, "|---|---|---|---|---|"]
+    numbers: dict[str, dict] = {}
+    for v, table in finals.items():
+        point, lo, hi = estimates["final"][v]
+        area = estimates.get("area", {}).get(v)
+        digits = 2 if metaworld else 1
+        cells = [v, str(len(table)), f"{point:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]",
+                 " / ".join(f"{x:.{digits}f}" for x in table[:, 0]),
+                 "-" if area is None else f"{area[0]:.{digits}f} [{area[1]:.{digits}f}, "
+                                          f"{area[2]:.{digits}f}]"]
+        rows.append("| " + " | ".join(cells) + " |")
+        numbers[v] = {"score": score_key, "per_seed": table[:, 0].tolist(),
+                      "iqm": point, "ci95": [lo, hi],
+                      **({"area_iqm": area[0], "area_ci95": [area[1], area[2]],
+                          "area_per_seed": areas[v][:, 0].tolist()} if area else {})}
+    return "\n".join(rows), numbers
+
+
 def ablation_table(task: str, numbers: dict[str, dict], missing: list[str]) -> str:
     """Every variant against ``drp`` at this budget, with what the paper reports beside it.
 
@@ -334,7 +410,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", default="drp,scratch",
                         help=f"comma-separated, or 'all' ({', '.join(VARIANTS)})")
     parser.add_argument("--tasks", default="DRP/Reach-v0", help="comma-separated env ids")
-    parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1")
+    parser.add_argument("--seeds", type=int, default=5, help="seeds 0 .. N-1")
     parser.add_argument("--steps", type=int, default=4000, help="env steps per run")
     parser.add_argument("--preset", default="small")
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel processes")
@@ -342,7 +418,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--prefill", type=int, default=1000, help="random steps first")
     parser.add_argument("--episode-steps", type=int, default=150, help="episode length")
     parser.add_argument("--eval-every", type=int, default=1000, help="env steps between evals")
-    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--eval-episodes", type=int, default=20,
+                        help="final evaluation episodes (Meta-World: the success rate's)")
     parser.add_argument("--pretrained", action="append", default=[], metavar="VARIANT=PATH",
                         help="weights for a variant instead of its shipped ones (repeatable)")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
@@ -394,6 +471,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{args.jobs} parallel run(s) x {args.threads} torch thread(s); total wall time "
               f"{total / 60:.0f} min.", ""]
     numbers: dict[str, dict] = {}
+    interval_numbers: dict[str, dict] = {}
     for task in tasks:
         task_runs = [r for r in runs if r["task"] == task]
         if not task_runs:
@@ -401,6 +479,8 @@ def main(argv: list[str] | None = None) -> int:
         randoms = {s: random_baseline(args, task, s) for s in sorted({r["seed"]
                                                                         for r in task_runs})}
         table, numbers[task] = summarize(task, task_runs, randoms)
+        intervals, interval_numbers[task] = interval_table(args, task, task_runs, randoms)
+        table = intervals + "\n\n" + table
         png = plot_task(args, task, variants, seeds, randoms, out_dir / f"{task_name(task)}.png")
         report += [f"### {task}", "", table, "", f"Curves: `{png}`", ""]
         print(f"\n{task}\n{table}\ncurves: {png}", flush=True)
@@ -413,7 +493,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\n{ablation}", flush=True)
     (out_dir / "results.md").write_text("\n".join(report) + "\n")
     (out_dir / "results.json").write_text(json.dumps(
-        {"command": command, "total_wall_s": total, "numbers": numbers, "runs": runs},
+        {"command": command, "total_wall_s": total, "numbers": numbers,
+         "intervals": interval_numbers, "runs": runs},
         indent=1) + "\n")
     print(f"\ntotal wall time {total / 60:.1f} min; tables: {out_dir / 'results.md'}")
     print(f"command: {command}")

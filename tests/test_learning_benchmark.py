@@ -122,3 +122,50 @@ def test_a_started_run_resumes_with_its_own_weights(tmp_path):
     save_checkpoint(checkpoint_path(run_dir(args, "DRP/Reach-v0", "drp", 0), 1000),
                     {"x": torch.zeros(1)})
     assert "--pretrained" not in finetune_command(args, "DRP/Reach-v0", "drp", 0)
+
+
+def _write_curve(args, task, variant, seed, points):
+    import json
+
+    folder = run_dir(args, task, variant, seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / "metrics.jsonl", "w") as f:
+        for step, value in points:
+            f.write(json.dumps({"step": step, "eval/success_rate": value}) + "\n")
+
+
+def test_curve_area_is_the_mean_score_over_the_env_steps(tmp_path):
+    from benchmarks.learning import curve_area
+
+    args = argparse.Namespace(logdir=str(tmp_path))
+    _write_curve(args, "DRP/Reach-v0", "drp", 0, [(0, 0.0), (1000, 1.0), (3000, 1.0)])
+    # trapezoids: 0.5 * 1000 + 1.0 * 2000 over 3000 steps
+    assert abs(curve_area(args, "DRP/Reach-v0", "drp", 0, "eval/success_rate")
+               - 2500 / 3000) < 1e-12
+    _write_curve(args, "DRP/Reach-v0", "drp", 1, [(0, 0.5)])
+    assert curve_area(args, "DRP/Reach-v0", "drp", 1, "eval/success_rate") is None
+
+
+def test_interval_table_gives_each_variant_an_iqm_inside_its_bootstrap_interval(tmp_path):
+    import numpy as np
+
+    from benchmarks.learning import interval_table
+
+    args = argparse.Namespace(logdir=str(tmp_path))
+    successes = {"drp": [0.0, 0.2, 0.4, 0.6, 1.0], "scratch": [0.5, 0.5, 0.5, 0.5, 0.5]}
+    runs = []
+    for variant, values in successes.items():
+        for seed, value in enumerate(values):
+            runs.append(_run(variant, seed, 100.0, value))
+            _write_curve(args, "DRP/Reach-v0", variant, seed, [(0, 0.0), (100, value)])
+    randoms = {s: {"returns": [1.0], "success_rate": 0.0} for s in range(5)}
+    table, numbers = interval_table(args, "DRP/Reach-v0", runs, randoms, reps=2000)
+    drp = numbers["drp"]
+    # IQM of five values: the mean of the middle three (with rliable's 25% trimming: 0.2..0.6)
+    assert abs(drp["iqm"] - 0.4) < 1e-9
+    assert drp["ci95"][0] <= drp["iqm"] <= drp["ci95"][1] and drp["ci95"][0] < drp["ci95"][1]
+    assert numbers["scratch"]["ci95"] == [0.5, 0.5]  # no spread, no interval
+    assert drp["per_seed"] == successes["drp"]
+    assert np.isclose(drp["area_iqm"], 0.2)  # half of each seed's final value, IQM 0.4 / 2
+    assert numbers["random policy"]["iqm"] == 0.0
+    assert "| drp | 5 | 0.40 [" in table
