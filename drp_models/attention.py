@@ -12,12 +12,12 @@ from drp_models.runtime.device import no_autocast
 
 # On CPU, keys up to this many are attended by plain products and a softmax: at the models'
 # short axes (a frame's 9-17 tokens, a clip's 25-32 frames, 16 context tokens) the flash
-# kernel's fixed costs outweigh its work (the pre-training Deconstruct step, all short axes,
-# 1.38x faster this way); at 56 keys and more the flash kernel is kept (docs/speed.md).
+# kernel's fixed costs outweigh its work; at the longer axes (the a^agg pass's 55-56 frames,
+# the context decoder's 64 keys) the flash kernel is as fast or faster (docs/speed.md).
 CPU_WRITTEN_OUT_MAX_KEYS = 32
-# Below this many keys torch's CPU softmax takes a scalar path, about four times slower (with
-# its backward) than the few vectorised operations of :class:`ShortRowSoftmax`; from 16 on
-# (one AVX-512 vector of float32) the library softmax is faster (docs/speed.md).
+# Below this many keys torch's CPU softmax takes a scalar path, slower (with its backward) than
+# the few vectorised operations of :class:`ShortRowSoftmax`; from 16 on (one AVX-512 vector of
+# float32) the library softmax is faster (docs/speed.md).
 CPU_SHORT_ROW_KEYS = 16
 
 
@@ -26,7 +26,7 @@ def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None) -> Tenso
     may read a key (broadcastable to [..., Lq, Lk]; every row must allow a key).
 
     On CPU under bf16 autocast the attention itself runs in float32 (the result is cast back):
-    the CPU flash kernel's bf16 backward is about ten times slower than its float32 one."""
+    the CPU flash kernel's bf16 backward is far slower than its float32 one (docs/speed.md)."""
     if q.device.type != "cpu":
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
     dtype = q.dtype
@@ -55,9 +55,9 @@ def attend_stacked(qkv: Tensor, heads: int, mask: Tensor | None = None) -> Tenso
     On CPU at key axes of up to :data:`CPU_WRITTEN_OUT_MAX_KEYS` one autograd function
     (:class:`StackedSelfAttention`) does the work: one cast and copy of qkv into the products'
     layout, one of the result back, and the three gradients written side by side into one
-    buffer that is cast once. Through the three slices, the backward pass cast each gradient
-    apart, then zero-filled and added the projection's gradient slice by slice (the DAE's
-    attention 1.2-1.3x faster with its backward, the Deconstruct step 1.04x; docs/speed.md)."""
+    buffer that is cast once. Through the three slices, the backward pass would cast each
+    gradient apart, then zero-fill and add the projection's gradient slice by slice
+    (docs/speed.md has the measurement)."""
     n, length, width = qkv.shape
     if width % (3 * heads):
         raise ValueError(f"attend_stacked: last axis {width} is not 3 x heads ({heads}) x d_head")
@@ -131,7 +131,7 @@ def _written_out(q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None) -> Tensor
     """The same function as ``F.scaled_dot_product_attention`` by products and a softmax.
 
     A single query (the a^agg pass's [MAT] rows) takes broadcast products and sums: as batched
-    products of one row, the backward's outer products run about twice as long."""
+    products of one row, the backward would run slow outer products (docs/speed.md)."""
     single = q.shape[-2] == 1
     q = q * q.shape[-1] ** -0.5
     scores = (q * k).sum(-1).unsqueeze(-2) if single else torch.matmul(q, k.transpose(-1, -2))

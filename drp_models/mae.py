@@ -138,7 +138,7 @@ class MotionMAE(nn.Module):
         ``dae.clip_time``)."""
         flow, coords, valid = atomic_inputs(batch)
         masked = self.sample_mask(valid, generator)
-        # the scored tokens' rows, gathered by index (a boolean index cost 3x as long); the
+        # the scored tokens' rows, gathered by index (faster than a boolean index); the
         # decoder's last MLP and output head run on them alone
         rows = masked.reshape(-1).nonzero().squeeze(1)
         pred = self._patches(self._decode(flow, coords, valid, masked, positions, segments,

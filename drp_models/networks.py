@@ -126,7 +126,7 @@ def _conv_by_patches(x: Tensor, conv: nn.Conv2d) -> Tensor:
     input patches: [N, H_out * W_out, C_out], positions in row-major order.
 
     For the encoder's last layer (a 2 x 2 output) this is the same map as the convolution,
-    several times faster with its backward on CPU than the library's kernel."""
+    faster with its backward on CPU than the library's kernel (docs/speed.md)."""
     (kh, kw), (sh, sw) = conv.kernel_size, conv.stride
     h_out = (x.shape[2] - kh) // sh + 1
     w_out = (x.shape[3] - kw) // sw + 1
@@ -158,7 +158,7 @@ def conv_transpose_by_phases(x: Tensor, conv: nn.ConvTranspose2d) -> Tensor:
     taps = conv.weight.reshape(cin, cout, j, 2, j, 2).flip(2, 4)  # [cin, cout, a, py, b, px]
     weight = taps.permute(3, 5, 1, 0, 2, 4).reshape(4 * cout, cin, j, j)  # (py, px, cout)
     bias = None if conv.bias is None else conv.bias.repeat(4)
-    # F.pad, not the convolution's own padding: the CPU kernel's padded form is ~2x slower here
+    # F.pad, not the convolution's own padding: the CPU kernel's padded form is slower here
     y = nn.functional.conv2d(nn.functional.pad(x, (j - 1,) * 4), weight, bias)
     n, _, m, m2 = y.shape
     y = y.permute(0, 2, 3, 1).reshape(n, m, m2, 2, 2, cout).transpose(2, 3)
@@ -197,7 +197,7 @@ class ConvDecoder(nn.Module):
         lead = feat.shape[:-1]
         x = self.linear(feat.reshape(-1, self.feature_dim))
         # The first transposed conv reads a 1 x 1 map: it is a matrix product with its weight
-        # (the same function as the conv, several times faster on CPU than the conv kernel).
+        # (the same function as the conv, faster on CPU than the conv kernel: docs/speed.md).
         first = self.net[0]
         cout, k = first.out_channels, first.kernel_size[0]
         x = x @ first.weight.reshape(x.shape[-1], cout * k * k)
@@ -207,7 +207,7 @@ class ConvDecoder(nn.Module):
         cpu_bf16 = computes_in_cpu_bf16(x)
         if cpu_bf16:
             # the second transposed conv (5 x 5 input) in float32: the CPU kernel's bf16 form
-            # takes about twice as long with its backward at this shape (the others gain)
+            # is slower with its backward at this shape (the others gain; docs/speed.md)
             with no_autocast(x.device):
                 x = self.net[2](x.float())
         else:

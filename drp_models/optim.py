@@ -10,7 +10,7 @@ import torch
 def adam(params: Iterable[torch.nn.Parameter], lr: float, eps: float = 1e-5,
          fused: bool = True) -> torch.optim.Adam:
     """Adam; ``fused=True`` uses PyTorch's fused kernel (the same update in one pass over the
-    parameters: several times faster a step on CPU) where this PyTorch has it for the device."""
+    parameters: faster a step on CPU, docs/speed.md) where this PyTorch has it for the device."""
     params = list(params)
     if fused and params:
         try:

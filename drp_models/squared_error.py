@@ -3,8 +3,9 @@ Eq. 6 and 8) are built on, as one autograd function.
 
 Forward: one cast of the prediction to float32, one in-place subtraction and one dot product;
 backward: one cast and one in-place product per input that needs a gradient. The library's
-``mse_loss(pred.float(), target, reduction="sum")`` with its float32 copy of a bf16 prediction
-and its backward took ~1.6x as long on the MAE's 1.5 M flow values on CPU.
+``mse_loss(pred.float(), target, reduction="sum")`` makes a float32 copy of a bf16 prediction
+and more passes over it, forward and backward: slower on CPU at the MAE's sizes
+(docs/speed.md).
 """
 
 from __future__ import annotations
