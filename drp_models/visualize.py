@@ -27,6 +27,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from drp_envs.atomic import ATOMIC_KEYS, FRAME_KEYS, TokenSpec  # noqa: E402
+from drp_envs.output_paths import folder_problem  # noqa: E402
 from drp_models.data.sampler import ClipSampler  # noqa: E402
 from drp_models.model import DRPModel  # noqa: E402
 from drp_models.networks import postprocess  # noqa: E402
@@ -204,10 +205,10 @@ def visualize(
     from drp_models.runtime.device import parse_device
 
     out = Path(out_dir)
-    _check_arguments(out, data, num_clips, context_steps, clips_per_label, seq_len)
+    cache = Path(cache_dir) if cache_dir is not None else out / CACHE_DIR
+    _check_arguments(out, data, cache, num_clips, context_steps, clips_per_label, seq_len)
     device = parse_device(device) if device is not None else default_device()
     info = read_pretrained(checkpoint)  # an unknown name fails before any extraction
-    cache = Path(cache_dir) if cache_dir is not None else out / CACHE_DIR
     sampler = ClipSampler.from_data(data, cache_dir=cache, seq_len=seq_len, seed=seed)
     diffs = sampler.config.spec.differences(TokenSpec.from_model(info.config), ("clips", "model"))
     if diffs:
@@ -233,12 +234,21 @@ def visualize(
     return paths
 
 
-def _check_arguments(out: Path, data: str | Path, num_clips: int, context_steps: int,
-                     clips_per_label: int, seq_len: int) -> None:
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file; give a folder for the figures")
+def _check_arguments(out: Path, data: str | Path, cache: Path, num_clips: int,
+                     context_steps: int, clips_per_label: int, seq_len: int) -> None:
+    """Refuse bad arguments before any work: output folders that are files or lie under one,
+    missing data, a cache that cannot be read (a foreign or damaged ``meta.json``)."""
+    from drp_models.data.shards import is_cache, read_cache_config
+
+    for option, folder in (("--out", out), ("--cache-dir", cache)):
+        problem = folder_problem(folder)
+        if problem is not None:
+            raise ValueError(f"{option} {problem}; give a folder for the figures"
+                             if option == "--out" else f"{option} {problem}")
     if not Path(data).exists():
         raise FileNotFoundError(f"--data {data} does not exist")
+    if is_cache(Path(data)):
+        read_cache_config(data)
     if num_clips < 1:
         raise ValueError(f"--clips must be >= 1, got {num_clips}")
     if clips_per_label < 1:

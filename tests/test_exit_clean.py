@@ -36,3 +36,24 @@ def test_envs_left_open_exit_without_tracebacks(order):
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0 and done.stdout.strip() == "ran", done.stderr
     assert "Traceback" not in done.stderr and "Exception ignored" not in done.stderr, done.stderr
+
+
+BARE = """
+from drp_envs.dmc import DMCBackend
+from drp_envs.metaworld import MetaWorldBackend
+
+meta = MetaWorldBackend("reach-v3")
+meta.reset(0)
+dmc = DMCBackend("walker", "run")
+dmc.reset(0)
+print("ran")
+"""
+
+
+def test_bare_backends_left_open_exit_without_tracebacks():
+    """The corpus renders through the backends themselves, with no env around them."""
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-c", BARE], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip() == "ran", done.stderr
+    assert "Traceback" not in done.stderr and "Exception ignored" not in done.stderr, done.stderr

@@ -1,12 +1,15 @@
 """Meta-World backend and env: spaces, upright frames, reproducible resets, foreground, actions,
 and Meta-World's own scripted policies succeeding through the wrapper."""
 
+import time
+
 import mujoco
 import numpy as np
 import pytest
 from metaworld.policies import ENV_POLICY_MAP
 
 from drp_envs.metaworld import MetaWorldBackend, MetaWorldEnv, metaworld_task_names
+from drp_envs.metaworld import backend as mw_backend
 from drp_envs.metaworld.backend import EPISODE_STEPS
 from drp_envs.registration import METAWORLD_TASKS
 
@@ -98,7 +101,7 @@ def test_foreground_is_robot_and_moving_objects(drawer_backend):
     assert np.isin(_geoms_of_bodies(model, HAND_BODIES), backend.foreground_geoms).any()
 
 
-@pytest.mark.parametrize("task", ["reach-v3", "drawer-open-v3"])
+@pytest.mark.parametrize("task", ["reach-v3", "drawer-open-v3", "box-close-v3", "pick-place-v3"])
 def test_reset_seed_reproduces_goal_objects_and_frames(task):
     backend = MetaWorldBackend(task)
     try:
@@ -194,3 +197,51 @@ def test_scripted_policy_succeeds_through_the_env(task):
         assert info["success"] == 1.0
     finally:
         env.close()
+
+
+RESET_SEEDS = 20
+RESET_SECONDS = 10.0  # for all seeds of one task (~2 s on two busy cores): bounded, not fast
+
+
+@pytest.mark.timeout(60)  # a reset that loops forever fails here instead of hanging the suite
+@pytest.mark.parametrize("task", metaworld_task_names())
+def test_every_task_resets_over_many_seeds(task):
+    """Tasks that reject a random vector too close to the goal (box-close rejects ~64% of them)
+    get a fresh one each time: every seed resets, in bounded time, to a distinct episode."""
+    backend = MetaWorldBackend(task, image_size=16)
+    try:
+        start = time.perf_counter()
+        states = [backend.reset(seed)[2]["state"] for seed in range(RESET_SEEDS)]
+        assert time.perf_counter() - start < RESET_SECONDS
+        assert len({state.tobytes() for state in states}) > RESET_SEEDS // 2
+    finally:
+        backend.close()
+
+
+def test_a_task_that_rejects_every_vector_raises(monkeypatch):
+    """With the bound at two draws a reset (one a placement, two placements a reset), every
+    rejection exceeds it: the reset raises a clear error instead of looping, and the backend
+    still gives the seed's own episode afterwards."""
+    task = "box-close-v3"
+    fresh = MetaWorldBackend(task, image_size=16)
+    expected = {seed: fresh.reset(seed)[2]["state"] for seed in range(12)}
+    fresh.close()
+    monkeypatch.setattr(mw_backend, "MAX_VECTOR_DRAWS", 2)
+    backend = MetaWorldBackend(task, image_size=16)
+    try:
+        failed = []
+        for seed in range(12):
+            try:
+                backend.reset(seed)
+            except RuntimeError as err:
+                assert "box-close-v3" in str(err) and f"seed={seed}" in str(err)
+                assert "rejected every one" in str(err)
+                failed.append(seed)
+        assert 0 < len(failed) < 12
+        with pytest.raises(RuntimeError, match="reset"):
+            backend.step(np.zeros(4, np.float32))  # no episode after a failed reset
+        monkeypatch.setattr(mw_backend, "MAX_VECTOR_DRAWS", 1000)
+        for seed in failed:
+            np.testing.assert_array_equal(backend.reset(seed)[2]["state"], expected[seed])
+    finally:
+        backend.close()

@@ -4,8 +4,14 @@ The backend owns three things Meta-World leaves to its caller:
 
 * Task sampling. ``reset(seed)`` of a Meta-World env does not reproduce the goal (the goal vector is
   drawn before any reseed). Here every reset reseeds the env's generator with the episode seed and
-  lets Meta-World draw the task's random vector (object and goal positions) from it, with the
-  task's own rejection rules: the same seed gives the same episode, different seeds differ.
+  draws the task's random vector (object and goal positions) from it, as Meta-World's seeded mode
+  does: the same seed gives the same episode, different seeds differ. Many tasks (box-close,
+  coffee-push, pick-place, ...) reject a vector whose object and goal lie too close and ask for
+  another; each request is a fresh draw, and a reset that draws :data:`MAX_VECTOR_DRAWS` vectors
+  without one accepted raises instead of looping. (A vector that stays fixed through the reset,
+  as ``set_task`` installs, makes such a task loop forever when it fails the check: the
+  midpoint of the random space fails it for box-close, coffee-pull, coffee-push and
+  disassemble.)
 * Rendering. One fixed camera ("corner" by default, as in IPV), drawn at ``image_size`` with the
   shadow map, multisampling and reflections off (many times faster than Meta-World's default
   renderer on CPU: docs/costs.md). The corner cameras look at the table upside down; frames are
@@ -18,9 +24,7 @@ The backend owns three things Meta-World leaves to its caller:
 
 from __future__ import annotations
 
-import atexit
 import pickle
-import weakref
 from typing import Any
 
 import mujoco
@@ -32,22 +36,16 @@ from metaworld.types import Task
 from drp_envs.ground_truth import BodyPoses, CameraView, SceneGeometry
 from drp_envs.image_size import check_image_size
 from drp_envs.processes import claim_gl
+from drp_envs.rendering import close_at_exit
 
 EPISODE_STEPS = 500  # Meta-World's max_path_length; supplementary 10.2.2
 _FOREGROUND_GROUP = 5  # geom group (unused by Meta-World's assets) holding the moving visual geoms
 _HIDDEN_GROUP = 3  # a geom group no scene option shows (unused by Meta-World's assets)
 _DEPTH_MARGIN = 0.002  # metres a pixel must lie in front of the background to count as foreground
-
-
-_open_renderers: weakref.WeakSet[_CameraRenderer] = weakref.WeakSet()
-_exit_hook_registered = False
-
-
-def _close_open_renderers() -> None:
-    # Registered after MuJoCo's own EGL atexit hook, so it runs first: GL contexts still open at
-    # exit are freed while the display is alive (otherwise their finalizers raise EGL errors).
-    for renderer in list(_open_renderers):
-        renderer.close()
+# Random vectors one reset may draw. The tasks' checks accept a draw with probability 0.3 or more
+# (box-close, the strictest, accepts ~36%), so a reset needs at most a few dozen draws; a reset
+# that reaches this bound has a check its random space cannot satisfy.
+MAX_VECTOR_DRAWS = 1000
 
 
 def metaworld_task_names() -> list[str]:
@@ -125,14 +123,12 @@ class _CameraRenderer:
             return
         if self._closed:
             raise RuntimeError("the Meta-World renderer is closed")
-        global _exit_hook_registered
         claim_gl()
         self._gl = mujoco.GLContext(self.size, self.size)
         self._gl.make_current()
-        if not _exit_hook_registered:
-            atexit.register(_close_open_renderers)
-            _exit_hook_registered = True
-        _open_renderers.add(self)
+        # after MuJoCo's EGL module registered its display's teardown at this first context:
+        # the context is freed at exit while the display is alive
+        close_at_exit(self)
         self._context = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
 
@@ -228,6 +224,8 @@ class MetaWorldBackend:
         self.image_size = int(image_size)
         self.camera = camera
         self._env = ALL_V3_ENVIRONMENTS[task]()  # no renderer of its own: we draw the frames
+        self._seed: int | None = None
+        self._draws = 0
         self._task_kwargs = {
             k: v for k, v in ML1_ARGS_KWARGS[task]["kwargs"].items() if k != "task_id"
         }
@@ -260,24 +258,45 @@ class MetaWorldBackend:
         return self._renderer.foreground_geoms.copy()
 
     def _install_task(self) -> None:
-        # One MT1-style task fixes the task's options and makes the goal part of the state;
-        # then the random vector (object and goal positions) is redrawn at every reset from the
-        # env's own generator (Meta-World's `seeded_rand_vec` mode, which keeps each task's
-        # rejection sampling), and `reset` reseeds that generator with the episode seed.
+        # One MT1-style task fixes the task's options and makes the goal part of the state.
+        # The vector it installs is never used: the task's reset asks for its random vector
+        # (object and goal positions) through `_get_state_rand_vec`, once per placement and
+        # again after each rejection, and every call draws afresh (`_draw_rand_vec`).
         space = self._env._random_reset_space
         data = {
             **self._task_kwargs,
-            "rand_vec": (space.low + space.high) / 2,  # replaced at the first reset
+            "rand_vec": (space.low + space.high) / 2,
             "env_cls": type(self._env),
             "partially_observable": False,
         }
         self._env.set_task(Task(env_name=self.task, data=pickle.dumps(data)))
         self._env._freeze_rand_vec = False
         self._env.seeded_rand_vec = True
+        self._env._get_state_rand_vec = self._draw_rand_vec  # shadows the class's method
+
+    def _draw_rand_vec(self) -> np.ndarray:
+        """A new random vector from the episode's generator (Meta-World's seeded draw, so the
+        episodes are those of its ``seeded_rand_vec`` mode), bounded per reset."""
+        self._draws += 1
+        if self._draws > MAX_VECTOR_DRAWS:
+            raise RuntimeError(
+                f"Meta-World {self.task}: reset(seed={self._seed}) drew {MAX_VECTOR_DRAWS} "
+                "random vectors and the task rejected every one (its random reset space cannot "
+                "satisfy its placement check)"
+            )
+        space = self._env._random_reset_space
+        vector = self._env.np_random.uniform(space.low, space.high, size=space.low.size)
+        self._env._last_rand_vec = vector
+        return vector
 
     def reset(self, seed: int) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-        """Start the episode fixed by ``seed``: (frame, foreground, info)."""
-        self._env.seed(int(seed))  # the task's random vector is drawn from this generator
+        """Start the episode fixed by ``seed``: (frame, foreground, info).
+
+        Raises:
+            RuntimeError: the task rejected :data:`MAX_VECTOR_DRAWS` random vectors in a row.
+        """
+        self._seed, self._draws, self.state = int(seed), 0, None
+        self._env.seed(self._seed)  # the task's random vector is drawn from this generator
         state, _ = self._env.reset()
         self._steps = 0
         self.state = state
@@ -286,9 +305,13 @@ class MetaWorldBackend:
         return frame, foreground, {"state": state.copy(), "success": 0.0}
 
     def step(
-        self, action: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, float, bool, bool, dict[str, Any]]:
-        """One agent step (one Meta-World step, 5 physics substeps)."""
+        self, action: np.ndarray, render: bool = True
+    ) -> tuple[np.ndarray | None, np.ndarray | None, float, bool, bool, dict[str, Any]]:
+        """One agent step (one Meta-World step, 5 physics substeps).
+
+        ``render=False`` skips the frame (frame and foreground are ``None``): for callers that
+        keep only every n-th frame, as the pre-training corpus does; the physics is the same.
+        """
         if self.state is None:
             raise RuntimeError("call reset() before step()")
         if self._steps >= EPISODE_STEPS:
@@ -297,7 +320,7 @@ class MetaWorldBackend:
         state, reward, terminated, truncated, mw_info = self._env.step(action)
         self._steps += 1
         self.state = state
-        frame, foreground = self._renderer.render(self._env.data)
+        frame, foreground = self._renderer.render(self._env.data) if render else (None, None)
         info = {key: float(value) for key, value in mw_info.items()}
         info["state"] = state.copy()
         truncated = bool(truncated) or self._steps >= EPISODE_STEPS

@@ -6,7 +6,8 @@ Layouts (auto-detected by :func:`discover`, or forced with ``layout=``):
     A folder, searched recursively, of video files (mp4/webm/avi/mkv/mov; hidden files and
     folders such as temporary files or ``.drp-cache`` are skipped). A video's id is its
     path relative to the folder without the extension. Labels, when a ``labels.json`` mapping
-    ``{id: label}`` lies in the folder (as ``drp videos`` writes), come from it.
+    ``{id: label}`` lies in the folder, come from it; ``drp videos`` maps each id to
+    ``{"source", "policy", "frames"}``, and the source is the label.
 ``"ssv2"``
     The official Something-Something-V2 layout: ``<id>.webm`` files plus the labels JSON files
     (``something-something-v2-train.json`` style: a list of ``{"id", "label", "template",
@@ -179,6 +180,8 @@ def _discover_files(root: Path) -> list[VideoRecord]:
     for path in _video_files(root):
         video_id = path.relative_to(root).with_suffix("").as_posix()
         label = labels.get(video_id)
+        if isinstance(label, dict):  # drp videos: {"source": ..., "policy": ..., "frames": ...}
+            label = label.get("source")
         records.append(VideoRecord(video_id, path, None if label is None else str(label)))
     return records
 

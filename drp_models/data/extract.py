@@ -11,7 +11,8 @@ The cache folder and its shards are the format of :mod:`drp_models.data.shards`.
 Records are split deterministically: sorted by id, record ``i`` goes to shard ``i % n``. A shard
 is written to a temporary file and renamed into place, then its report; a killed run leaves only
 a temporary file that the next run ignores and replaces. A video that cannot be read is skipped
-and listed in the report, never a crash.
+and listed in the report, never a crash; when the shard holds the others, an
+`UnreadableVideosWarning` names it too (whatever ``progress`` says).
 
 A shard counts as finished, and is left as is by later runs, only when its report lists the
 same inputs (each video's path, size and modification time) as the corpus holds now and the
@@ -32,6 +33,7 @@ import hashlib
 import sys
 import time
 import traceback
+import warnings
 import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -40,6 +42,8 @@ from pathlib import Path
 from tqdm import tqdm
 
 from drp_envs.atomic import AtomicActionExtractor, AtomicConfig, extract_clip
+from drp_envs.output_paths import folder_problem
+from drp_models.data.contact_sheet import write_contact_sheet
 from drp_models.data.corpora import LAYOUTS, VideoRecord, discover, load_frames
 from drp_models.data.shards import (
     cache_meta,
@@ -52,8 +56,9 @@ from drp_models.data.shards import (
     write_json,
     write_shard,
 )
+from drp_models.data.split import carry_split
 from drp_models.data.video_io import VideoReadError
-from drp_models.runtime.atomic_write import FileWriteError, remove_stale_temps
+from drp_models.runtime.atomic_write import FileWriteError, ensure_folder, remove_stale_temps
 
 
 def video_seed(seed: int, video_id: str) -> int:
@@ -238,7 +243,7 @@ def extract_corpus(
             return report
         if progress and path.exists():
             print(f"{path.name}: rebuilding: {why}")
-    out.mkdir(parents=True, exist_ok=True)
+    ensure_folder(out)  # a file, or a path under one: a one-line error before any work
     check_meta(out, meta)
     remove_stale_temps(out)  # temporaries of killed runs (their process is gone)
     start = time.perf_counter()
@@ -274,19 +279,39 @@ def extract_corpus(
         path.unlink(missing_ok=True)
     report.seconds = time.perf_counter() - start
     write_json(report.report_path, report.to_json())
+    carry_split(data, out)  # the corpus's split.json and a contact sheet, beside meta.json
+    write_contact_sheet(out)
     if progress:
         print(report.summary())
+    if report.skipped and report.written:  # said whatever `progress` says (drp extract --quiet)
+        warnings.warn(f"{report.shard_path.name}: {len(report.skipped)} of {len(mine)} videos "
+                      f"could not be read and were skipped ({_first_failure(report)}); see "
+                      f"{report.report_path}", UnreadableVideosWarning, stacklevel=2)
     return report
 
 
+class UnreadableVideosWarning(UserWarning):
+    """Some videos of a shard could not be read; the shard holds the others."""
+
+
+def _first_failure(report: ExtractReport) -> str:
+    video_id, reason = next(iter(report.skipped.items()))
+    return f"first {video_id}: {' '.join(str(reason).split())}"  # on one line
+
+
 def _run(args: argparse.Namespace) -> int:
-    """``drp extract``: 0 on success, 1 if every video of the shard failed, 2 on bad input."""
+    """``drp extract``: 0 on success, 1 if every video of the shard failed, 2 on bad input; an
+    error or a warning is one line on stderr whatever ``--quiet`` says (it silences progress)."""
     try:
+        problem = folder_problem(args.out)
+        if problem is not None:
+            raise ValueError(f"--out {problem}")
         config = AtomicConfig(
             num_points=args.num_points,
             patch_size=args.patch_size,
             image_size=args.image_size,
             mode=args.mode,
+            flow=args.flow,
         )
         report = extract_corpus(
             args.data,
@@ -302,7 +327,12 @@ def _run(args: argparse.Namespace) -> int:
     except (ValueError, FileWriteError) as err:
         print(f"drp extract: error: {err}", file=sys.stderr)
         return 2
-    return 0 if report.ok or not report.skipped else 1
+    if report.ok or not report.skipped:
+        return 0
+    print(f"drp extract: error: {report.shard_path.name}: none of its {len(report.skipped)} "
+          f"videos could be read ({_first_failure(report)}); see {report.report_path}",
+          file=sys.stderr)
+    return 1
 
 
 def add_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -326,6 +356,8 @@ def add_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentPars
     parser.add_argument("--patch-size", type=int, default=defaults.patch_size, help="P")
     parser.add_argument("--image-size", type=int, default=defaults.image_size, help="frame side")
     parser.add_argument("--mode", choices=("local", "global"), default=defaults.mode)
+    parser.add_argument("--flow", choices=("dis", "learned"), default=defaults.flow,
+                        help="dense flow estimator (AtomicConfig.flow; docs/atomic.md)")
     parser.add_argument("--min-frames", type=int, default=25, help="drop shorter videos")
     parser.add_argument("--seed", type=int, default=0, help="base keypoint-sampling seed")
     parser.add_argument("--layout", choices=LAYOUTS, default=None, help="force a corpus layout")
