@@ -21,11 +21,14 @@ valid slots of all steps:
 
 Variants are extractor settings (AtomicConfig fields) on the env's defaults (``default``:
 flow on the foreground, points moved by the flow, snapped back onto the foreground, relative
-motion filter; ``lk``: the earlier default, Lucas-Kanade checked against the flow);
+motion filter; ``lk``: the earlier default, Lucas-Kanade checked against the flow; ``learned``:
+the learned flow network in place of DIS, ``learned-raw`` without blanking the background);
 ``simulator`` is the environment's ``atomic_source="simulator"`` mode (exact flow, points moved
 by it): an upper bound, not an estimate. ``clip`` re-extracts the rendered frames as
 ``drp extract`` does a video (bidirectional tracking through clips of 60 frames, motion
-foreground; ``clip+fg``: with the simulator's masks), judged by the same ground truth.
+foreground; ``clip+fg``: with the simulator's masks; ``clip-learned`` and ``clip-learned+fg``:
+the same with the learned flow; ``clip-learned-fg0.1``: with the motion foreground's
+``foreground_min_flow`` at 0.1 px), judged by the same ground truth.
 
 With ``--flow-study`` it also measures dense flow alone against the exact flow on the robot's
 pixels: DIS (the default settings, OpenCV's stock medium and fast presets) and Farneback, on the
@@ -88,8 +91,14 @@ VARIANTS: dict[str, dict] = {
     "fg+flow+snap": {"min_motion_share": 0.0},
     "no-motion-filter": {"min_motion_std": 0.0},
     "simulator": {"atomic_source": "simulator"},
+    "learned": {"flow": "learned"},  # the learned flow network (drp_envs.atomic.learned_flow)
+    "learned-raw": {"flow": "learned", "flow_on_foreground": False},
     "clip": {},  # drp extract's bidirectional clip tracking of the frames, motion foreground
     "clip+fg": {},  # the same with the simulator's foreground masks
+    "clip-learned": {"flow": "learned"},  # clip tracking with the learned flow
+    "clip-learned+fg": {"flow": "learned"},
+    # the motion foreground's threshold lowered to suit the learned flow's quiet background
+    "clip-learned-fg0.1": {"flow": "learned", "foreground_min_flow": 0.1},
 }
 # Variants whose flow is estimated on the same states rendered larger (``RenderedFlow``):
 # name -> (flow method of FLOW_METHODS or CONTRIB_FLOWS, render size). Measurement only: the
@@ -379,8 +388,9 @@ def measure(env_id: str, variant: str, steps: int, seed: int, noise: float) -> d
     """Figures of ``variant`` on ``env_id`` against the simulator's ground truth."""
     if variant.startswith("clip"):
         records, first_frame, _, config = run_env(env_id, "default", steps, seed, noise)
+        config = dataclasses.replace(config, **VARIANTS[variant])
         records, seconds = clip_records(
-            records, first_frame, config, CLIP_FRAMES, seed, masks=variant == "clip+fg"
+            records, first_frame, config, CLIP_FRAMES, seed, masks=variant.endswith("+fg")
         )
         tally = evaluate(records, config)
     else:

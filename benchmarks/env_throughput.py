@@ -16,7 +16,10 @@ three alike):
              (both from a persistent ``mujoco.Renderer`` scene)
 
 Also printed: the share of the full step spent inside the atomic-action extractor (its calls
-are timed) and full/bare. Targets (PASS/FAIL): DRP/WalkerRun-v0 and DRP/DrawerOpen-v0 full step
+are timed) and full/bare. ``--learned`` adds a fourth interleaved case, the full env with the
+learned flow (``atomic_source="learned"``), and prints what it adds to a step: the difference
+of the two extractors' time a step (the only work that differs), target (PASS/FAIL) at most
+10 ms. Targets (PASS/FAIL): DRP/WalkerRun-v0 and DRP/DrawerOpen-v0 full step
 at most 1.3x bare; token share under 15% on every env. Resets are not timed.
 
 ``--num-envs N`` also times the collection of ``drp finetune --num-envs N`` (N async workers,
@@ -57,6 +60,7 @@ IMAGE_SIZE = 64
 RATIO_TARGETS = {"DRP/WalkerRun-v0": 1.3, "DRP/DrawerOpen-v0": 1.3}  # max full / bare
 TOKEN_SHARE_TARGET = 0.15  # max share of the full step spent extracting tokens
 VECTOR_TARGET = 1.6  # min env steps/s of N = 2 async workers over one env in-process
+LEARNED_ADDED_MS = 10.0  # max ms the learned flow may add to a step
 
 
 def vector_rates(env_id: str, num_envs: int, steps: int, rounds: int, seed: int) -> dict:
@@ -118,8 +122,8 @@ class Case:
         return self.steps / self.seconds if self.seconds else float("nan")
 
 
-def _full_case(env_id: str) -> Case:
-    env = gym.make(env_id)
+def _full_case(env_id: str, atomic_source: str = "estimated", name: str = "full") -> Case:
+    env = gym.make(env_id, atomic_source=atomic_source)
     extractor = env.unwrapped.extractor
     timed = {"seconds": 0.0}
 
@@ -141,7 +145,7 @@ def _full_case(env_id: str) -> Case:
         _, _, terminated, truncated, _ = env.step(action)
         return terminated or truncated
 
-    case = Case("full", step, lambda: env.reset(seed=next(seeds)), env.close, env.action_space)
+    case = Case(name, step, lambda: env.reset(seed=next(seeds)), env.close, env.action_space)
     case.extra = timed
     return case
 
@@ -234,8 +238,11 @@ def _metaworld_cases(task: str) -> list[Case]:
     return [default, bare]
 
 
-def measure(env_id: str, steps: int, chunk: int, seed: int) -> dict[str, float]:
-    """Interleaved rates of the three cases of ``env_id`` and the full step's token share."""
+def measure(
+    env_id: str, steps: int, chunk: int, seed: int, learned: bool = False
+) -> dict[str, float]:
+    """Interleaved rates of the three cases of ``env_id`` (four with ``learned``) and the full
+    step's token share."""
     if env_id in DMCR_TASKS:
         baselines = _dmc_cases(*DMCR_TASKS[env_id])
     elif env_id in METAWORLD_TASKS:
@@ -243,6 +250,8 @@ def measure(env_id: str, steps: int, chunk: int, seed: int) -> dict[str, float]:
     else:
         raise ValueError(f"unknown env id {env_id!r}; expected one of {drp_envs.ENV_IDS}")
     cases = [_full_case(env_id), *baselines]
+    if learned:
+        cases.append(_full_case(env_id, "learned", "learned"))
     rng = np.random.default_rng(seed)
     space = cases[0].action_space
     try:
@@ -250,7 +259,9 @@ def measure(env_id: str, steps: int, chunk: int, seed: int) -> dict[str, float]:
             case.reset()
             case.run(rng.uniform(space.low, space.high, (5, *space.shape)).astype(np.float32))
             case.seconds, case.steps = 0.0, 0  # warm-up not counted
-        cases[0].extra["seconds"] = 0.0
+        for case in cases:
+            if case.extra:
+                case.extra["seconds"] = 0.0
         rounds = max(1, steps // chunk)
         for r in tqdm(range(rounds), desc=env_id, leave=False):
             actions = rng.uniform(space.low, space.high, (chunk, *space.shape)).astype(np.float32)
@@ -259,8 +270,8 @@ def measure(env_id: str, steps: int, chunk: int, seed: int) -> dict[str, float]:
     finally:
         for case in cases:
             case.close()
-    full, default, bare = cases
-    return {
+    full, default, bare = cases[:3]
+    result = {
         "full": full.rate,
         "default": default.rate,
         "bare": bare.rate,
@@ -268,6 +279,14 @@ def measure(env_id: str, steps: int, chunk: int, seed: int) -> dict[str, float]:
         "speedup": full.rate / default.rate,
         "token_share": full.extra["seconds"] / full.seconds,
     }
+    if learned:
+        net = cases[3]
+        result["learned"] = net.rate
+        result["learned_share"] = net.extra["seconds"] / net.seconds
+        result["added_ms"] = 1000 * (
+            net.extra["seconds"] / net.steps - full.extra["seconds"] / full.steps
+        )
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -279,6 +298,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--num-envs", type=int, default=0,
                         help="also time N async workers against one env in-process (0: skip)")
     parser.add_argument("--rounds", type=int, default=3, help="alternating rounds (--num-envs)")
+    parser.add_argument("--learned", action="store_true",
+                        help="also time the env with the learned flow (atomic_source='learned')")
     args = parser.parse_args(argv)
     unknown = [e for e in args.envs if e not in drp_envs.ENV_IDS]
     if unknown or args.steps < 1 or args.chunk < 1:
@@ -286,7 +307,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.num_envs < 0 or args.num_envs == 1 or args.rounds < 1:
         parser.error("--num-envs must be 0 (skip) or >= 2; --rounds >= 1")
 
-    results = {env_id: measure(env_id, args.steps, args.chunk, args.seed) for env_id in args.envs}
+    results = {
+        env_id: measure(env_id, args.steps, args.chunk, args.seed, args.learned)
+        for env_id in args.envs
+    }
 
     print(f"\nagent steps/s, {IMAGE_SIZE}x{IMAGE_SIZE}, random actions, {args.steps} timed steps "
           f"per case in chunks of {args.chunk}, cases interleaved; {os.cpu_count()} CPUs, "
@@ -310,6 +334,14 @@ def main(argv: list[str] | None = None) -> int:
         failed |= not ok
         print(f"{'PASS' if ok else 'FAIL'}  {env_id} token share < "
               f"{100 * TOKEN_SHARE_TARGET:.0f}%: {100 * r['token_share']:.1f}%")
+    if args.learned:
+        print("\nlearned flow (atomic_source='learned'), same interleaved rounds:")
+        for env_id, r in results.items():
+            ok = r["added_ms"] <= LEARNED_ADDED_MS
+            failed |= not ok
+            print(f"{'PASS' if ok else 'FAIL'}  {env_id} adds {r['added_ms']:.2f} ms a step "
+                  f"(<= {LEARNED_ADDED_MS:.0f}): {r['learned']:.1f} steps/s against "
+                  f"{r['full']:.1f}, token share {100 * r['learned_share']:.1f}%")
     if args.num_envs:
         print(f"\nenv steps/s of {args.num_envs} async workers (spawn, shared-memory "
               f"observations) against one env in-process, {args.rounds} alternating rounds of "
@@ -329,6 +361,7 @@ def main(argv: list[str] | None = None) -> int:
         ["--steps", str(args.steps), "--chunk", str(args.chunk), "--seed", str(args.seed),
          *(["--num-envs", str(args.num_envs), "--rounds", str(args.rounds)]
            if args.num_envs else []),
+         *(["--learned"] if args.learned else []),
          "--envs", *args.envs]
     )
     print(f"\nreproduce: MUJOCO_GL={os.environ['MUJOCO_GL']} python benchmarks/env_throughput.py "

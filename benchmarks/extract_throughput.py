@@ -6,6 +6,11 @@ patches and writing the shard), and, separately, the sampler drawing batches fro
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/extract_throughput.py
     MUJOCO_GL=egl .venv/bin/python benchmarks/extract_throughput.py --data /path/to/ssv2 --limit 200
+    MUJOCO_GL=egl .venv/bin/python benchmarks/extract_throughput.py --flow learned
+
+With ``--flow learned`` each clip's forward and backward flows go to the network in batched
+calls (:meth:`drp_envs.atomic.AtomicActionExtractor.estimate_flows`). The printed frames/s also
+give the time of a 200,000-frame corpus.
 """
 
 from __future__ import annotations
@@ -41,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--clip-tracking", choices=("bidirectional", "online"),
                         default=AtomicConfig().clip_tracking,
                         help="how points are tracked through each video (see AtomicConfig)")
+    parser.add_argument("--flow", choices=("dis", "learned"), default=AtomicConfig().flow,
+                        help="dense flow estimator (AtomicConfig.flow)")
     parser.add_argument("--batch-size", type=int, default=16, help="sampler batch size")
     parser.add_argument("--keep", action="store_true", help="keep the rendered videos and cache")
     args = parser.parse_args(argv)
@@ -69,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         image_size=args.image_size,
         mode=args.mode,
         clip_tracking=args.clip_tracking,
+        flow=args.flow,
     )
     start = time.perf_counter()
     report = extract_corpus(records, work / "cache", config=config, min_frames=2, progress=False)
@@ -78,7 +86,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{seconds:.2f} s = {len(report.ok) / seconds:.2f} videos/s, "
         f"{report.num_frames / seconds:.0f} frames/s "
         f"({len(report.skipped)} unreadable, config K={config.num_points} P={config.patch_size} "
-        f"S={config.image_size} {config.mode}, {config.clip_tracking} tracking)"
+        f"S={config.image_size} {config.mode}, {config.clip_tracking} tracking, "
+        f"{config.flow} flow; 200,000 frames would take "
+        f"{200_000 / max(report.num_frames / seconds, 1e-9) / 60:.0f} min)"
     )
     seq_len = min(25, max(_lengths(work / "cache")))
     sampler = ClipSampler(work / "cache", seq_len=seq_len)

@@ -8,11 +8,13 @@ built from it.
 
 At reset there is no previous frame: flow and mask are zero.
 
-Where the tokens come from (``atomic_source``): ``"estimated"`` (the default, and the only
-source pre-training videos have) runs the extractor on the rendered frames; ``"simulator"`` is
-an upper-bound ablation: the flow is the simulator's exact flow (:mod:`drp_envs.ground_truth`)
-and the points move with it, so the tokens hold no estimation error. Its cost is one extra
-segmentation pass a step.
+Where the tokens come from (``atomic_source``, which sets :attr:`AtomicConfig.flow`):
+``"estimated"`` (the default, and the only source pre-training videos have) runs the extractor
+on the rendered frames with the default estimator; ``"dis"`` and ``"learned"`` name the
+estimator (OpenCV's DIS, or the network trained on the simulators' exact flow,
+:mod:`drp_envs.atomic.learned_flow`); ``"simulator"`` is an upper-bound ablation: the flow is the
+simulator's exact flow (:mod:`drp_envs.ground_truth`) and the points move with it, so the tokens
+hold no estimation error. Its cost is one extra segmentation pass a step.
 
 Actions: a wrong shape or a non-finite value raises ``ValueError``; values outside the bounds
 are clipped to them (as Meta-World does).
@@ -37,8 +39,9 @@ from gymnasium import spaces
 from drp_envs.atomic import AtomicActionExtractor, AtomicConfig
 from drp_envs.ground_truth import SimulatorMotion
 from drp_envs.processes import exit_with_parent
+from drp_envs.rendering import close_at_exit
 
-ATOMIC_SOURCES = ("estimated", "simulator")
+ATOMIC_SOURCES = ("estimated", "dis", "learned", "simulator")
 
 
 class SimBackend(Protocol):
@@ -69,7 +72,8 @@ class DRPEnv(gym.Env):
         render_mode: ``None`` or ``"rgb_array"`` (returns the current frame).
         atomic_mode: ``"local"`` (K patches at tracked points) or ``"global"`` (one token: the
             whole flow field resized to P x P, the paper's Global Flow ablation).
-        atomic_source: ``"estimated"`` (flow estimated from the frames) or ``"simulator"``
+        atomic_source: ``"estimated"`` (flow estimated from the frames by the default
+            estimator), ``"dis"`` or ``"learned"`` (that estimator), or ``"simulator"``
             (exact flow from the simulator's state, points moved with it: an upper-bound
             ablation; the backend must provide scene geometry, see
             :class:`~drp_envs.ground_truth.GroundTruthSource`).
@@ -114,9 +118,10 @@ class DRPEnv(gym.Env):
             patch_size=patch_size,
             image_size=image_size,
             mode=atomic_mode,
-            **({"tracker": "flow"} if atomic_source == "simulator" else {}),
+            **_flow_fields(atomic_source),
         )
-        self._motion = SimulatorMotion(backend) if atomic_source == "simulator" else None
+        simulated = self.atomic_config.flow == "simulator"
+        self._motion = SimulatorMotion(backend) if simulated else None
         self.extractor = AtomicActionExtractor(self.atomic_config)
         self.action_space = backend.action_space
         self.observation_space = self.atomic_config.spec.observation_space()
@@ -127,6 +132,7 @@ class DRPEnv(gym.Env):
         self._actions: list[np.ndarray] = []  # this episode's clipped actions, for copies
         # Set by subclasses: the keyword arguments that rebuild this env (for pickling).
         self._init_kwargs: dict[str, Any] | None = None
+        close_at_exit(self)  # if left open, closed at exit before the EGL display goes
 
     def _observation(self, tokens: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {"pixels": self._frame, **tokens}
@@ -235,6 +241,15 @@ class DRPEnv(gym.Env):
                 self.extractor.step(frame, foreground=foreground, flow=exact)
         if state["closed"]:
             self.close()
+
+
+def _flow_fields(atomic_source: str) -> dict[str, str]:
+    """The :class:`AtomicConfig` fields an ``atomic_source`` sets."""
+    if atomic_source == "estimated":
+        return {}
+    if atomic_source == "simulator":
+        return {"flow": "simulator", "tracker": "flow"}
+    return {"flow": atomic_source}
 
 
 def check_render_mode(render_mode: str | None) -> None:

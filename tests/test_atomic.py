@@ -19,6 +19,7 @@ from drp_envs.atomic import (
     draw_keypoints,
     empty_tokens,
     extract_clip,
+    make_flow,
 )
 
 S = 64
@@ -314,6 +315,7 @@ def test_bad_frames_and_masks_raise_value_error():
         ("dis_preset", "slow"),
         ("dis_refinement", -1),
         ("dis_patch_stride", 0),
+        ("flow", "raft"),
     ],
 )
 def test_bad_config_values_raise_value_error(field, value):
@@ -503,6 +505,37 @@ def test_flow_on_foreground_blanks_the_background_of_both_frames_only_when_both_
         np.testing.assert_array_equal(prev[grown_a], frames[0][grown_a])
         ext.step(frames[2])  # no mask for the new frame: the whole frames are used
         assert flow.seen[1][:, :19].any()
+
+
+class BatchedRecordingFlow:
+    """The default DIS through a ``batch`` method, counting the calls (as the learned flow is
+    called)."""
+
+    def __init__(self) -> None:
+        self.dis, self.calls = make_flow(AtomicConfig()), 0
+
+    def batch(self, prevs: np.ndarray, nexts: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        return np.stack([self.dis(a, b) for a, b in zip(prevs, nexts, strict=True)])
+
+
+def test_estimate_flows_blanks_each_pair_as_estimate_flow_does_and_batches_the_model():
+    frames = shifted_frames(4, 1.0, 0.5)
+    masks = np.zeros((4, S, S), bool)
+    for t in range(4):
+        masks[t, 16:40, 12 + t : 36 + t] = True
+    ext = AtomicActionExtractor(AtomicConfig())
+    flows = ext.estimate_flows(frames[:-1], frames[1:], masks[:-1], masks[1:])
+    for t in range(3):
+        one = ext.estimate_flow(frames[t], frames[t + 1], masks[t], masks[t + 1])
+        np.testing.assert_array_equal(flows[t], one)
+    assert not np.array_equal(flows[0], ext.estimate_flow(frames[0], frames[1]))  # blanked
+    batched = BatchedRecordingFlow()
+    tokens = extract_clip(frames, masks, seed=0, extractor=AtomicActionExtractor(flow=batched))
+    assert batched.calls == 1  # a clip's forward and backward flows in one call
+    plain = extract_clip(frames, masks, seed=0)
+    for key in plain:
+        np.testing.assert_array_equal(tokens[key], plain[key])
 
 
 def test_bidirectional_clip_tracking_keeps_each_slot_on_one_point_that_follows_the_motion():

@@ -10,6 +10,7 @@ clips)::
     clip = extract_clip(frames, foreground=None, config=ext.config, seed=0)  # leading T axis
     ext.config.spec  # TokenSpec: the keys and shapes of the tokens (spec.py)
     # (videos: points tracked forward and backward through the whole clip, see clip.py)
+    AtomicConfig(flow="learned")  # the flow estimator: "dis", "learned" or "simulator"
 """
 
 from drp_envs.atomic.clip import ClipTracks, track_clip
@@ -17,6 +18,7 @@ from drp_envs.atomic.config import AtomicConfig
 from drp_envs.atomic.draw import draw_clip, draw_keypoints
 from drp_envs.atomic.extractor import (
     AtomicActionExtractor,
+    blank_background,
     check_foreground,
     check_frame,
     clip_tracks,
@@ -24,8 +26,9 @@ from drp_envs.atomic.extractor import (
     extract_clip,
     tokens_from_tracks,
 )
-from drp_envs.atomic.flow import DISFlow, FlowEstimator
+from drp_envs.atomic.flow import DISFlow, FlowEstimator, make_flow
 from drp_envs.atomic.foreground import Foreground, MotionForeground
+from drp_envs.atomic.learned_flow import LearnedFlow
 from drp_envs.atomic.spec import ATOMIC_KEYS, FRAME_KEYS, TokenSpec
 from drp_envs.atomic.tracker import FlowTracker, LKTracker, PointTracker, make_tracker
 
@@ -40,9 +43,11 @@ __all__ = [
     "FlowTracker",
     "Foreground",
     "LKTracker",
+    "LearnedFlow",
     "MotionForeground",
     "PointTracker",
     "TokenSpec",
+    "blank_background",
     "check_foreground",
     "check_frame",
     "clip_tracks",
@@ -50,6 +55,7 @@ __all__ = [
     "draw_keypoints",
     "empty_tokens",
     "extract_clip",
+    "make_flow",
     "make_tracker",
     "tokens_from_tracks",
     "track_clip",

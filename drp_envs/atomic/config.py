@@ -3,26 +3,22 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Annotated, Literal
 
-from drp_envs.atomic.spec import MODES, TokenSpec
-from drp_envs.image_size import check_image_size
+from drp_envs.atomic.spec import TokenSpec
+from drp_envs.config_fields import (
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    PositiveUnitFloat,
+    Range,
+    check_fields,
+)
+from drp_envs.image_size import MIN_IMAGE_SIZE
 
 TRACKERS = ("lk", "flow")
 CLIP_TRACKING = ("bidirectional", "online")
-
-
-def _check_int(name: str, value: object, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ValueError(f"AtomicConfig.{name} must be an int >= {low}, got {value!r}")
-
-
-def _check_float(name: str, value: object, low: float, strict: bool = False) -> None:
-    ok = isinstance(value, int | float) and not isinstance(value, bool)
-    ok = ok and (value > low if strict else value >= low)
-    if not ok:
-        relation = ">" if strict else ">="
-        raise ValueError(f"AtomicConfig.{name} must be a number {relation} {low}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -96,82 +92,47 @@ class AtomicConfig:
             flow's time at 64 x 64).
         dis_patch_stride: patch stride of the default DIS flow, replacing the preset's own (3
             for medium). docs/atomic.md has the measured trade-off of these two.
+        flow: the dense flow estimator. ``"dis"``: OpenCV's DIS (the ``dis_*`` fields);
+            ``"learned"``: the small network trained on the simulators' exact flow, shipped
+            with the package (:mod:`drp_envs.atomic.learned_flow`); ``"simulator"``: no
+            estimator, the caller gives the exact flow to every step (what the environments'
+            ``atomic_source="simulator"`` does). docs/atomic.md has the measurements behind
+            the default.
     """
 
-    num_points: int = 16
-    patch_size: int = 16
-    image_size: int = 64
+    num_points: PositiveInt = 16
+    patch_size: PositiveInt = 16
+    image_size: Annotated[int, Range(low=MIN_IMAGE_SIZE)] = 64
     mode: Literal["local", "global"] = "local"
-    motion_window: int = 8
-    min_motion_std: float = 0.2
-    min_motion_share: float = 0.25
-    min_distance: float = 3.0
-    feature_quality: float | None = None
+    motion_window: Annotated[int, Range(low=2)] = 8
+    min_motion_std: NonNegativeFloat = 0.2
+    min_motion_share: NonNegativeFloat = 0.25
+    min_distance: NonNegativeFloat = 3.0
+    feature_quality: PositiveUnitFloat | None = None
     tracker: Literal["lk", "flow"] = "flow"
-    snap_distance: float = 2.0
+    snap_distance: NonNegativeFloat = 2.0
     flow_on_foreground: bool = True
     clip_tracking: Literal["bidirectional", "online"] = "bidirectional"
-    clip_fb_tolerance: float = 1.0
-    lk_window: int = 9
-    lk_levels: int = 1
-    track_max_error: float = 2.0
-    foreground_min_flow: float = 0.5
-    foreground_kernel: int = 3
+    clip_fb_tolerance: PositiveFloat = 1.0
+    lk_window: Annotated[int, Range(low=3)] = 9  # odd
+    lk_levels: NonNegativeInt = 1
+    track_max_error: PositiveFloat = 2.0
+    foreground_min_flow: NonNegativeFloat = 0.5
+    foreground_kernel: PositiveInt = 3
     dis_preset: Literal["ultrafast", "fast", "medium"] = "medium"
-    dis_refinement: int = 0
-    dis_patch_stride: int = 4
+    dis_refinement: NonNegativeInt = 0
+    dis_patch_stride: PositiveInt = 4
+    flow: Literal["dis", "learned", "simulator"] = "dis"
 
     def __post_init__(self) -> None:
-        _check_int("num_points", self.num_points, 1)
-        _check_int("patch_size", self.patch_size, 1)
-        check_image_size(self.image_size, "AtomicConfig.image_size")
+        check_fields(self)  # every field's type and range (drp_envs.config_fields)
         if self.patch_size > self.image_size:
             raise ValueError(
                 f"AtomicConfig.patch_size ({self.patch_size}) must not exceed image_size "
                 f"({self.image_size})"
             )
-        if self.mode not in MODES:
-            raise ValueError(f"AtomicConfig.mode must be one of {MODES}, got {self.mode!r}")
-        _check_int("motion_window", self.motion_window, 2)
-        _check_float("min_motion_std", self.min_motion_std, 0.0)
-        _check_float("min_motion_share", self.min_motion_share, 0.0)
-        _check_float("min_distance", self.min_distance, 0.0)
-        if self.tracker not in TRACKERS:
-            raise ValueError(
-                f"AtomicConfig.tracker must be one of {TRACKERS}, got {self.tracker!r}"
-            )
-        _check_float("snap_distance", self.snap_distance, 0.0)
-        if self.clip_tracking not in CLIP_TRACKING:
-            raise ValueError(
-                f"AtomicConfig.clip_tracking must be one of {CLIP_TRACKING}, "
-                f"got {self.clip_tracking!r}"
-            )
-        _check_float("clip_fb_tolerance", self.clip_fb_tolerance, 0.0, strict=True)
-        if not isinstance(self.flow_on_foreground, bool):
-            raise ValueError(
-                f"AtomicConfig.flow_on_foreground must be a bool, got {self.flow_on_foreground!r}"
-            )
-        if self.feature_quality is not None:
-            _check_float("feature_quality", self.feature_quality, 0.0, strict=True)
-            if self.feature_quality > 1.0:
-                raise ValueError(
-                    f"AtomicConfig.feature_quality must be None or in (0, 1], "
-                    f"got {self.feature_quality!r}"
-                )
-        _check_int("lk_window", self.lk_window, 3)
         if self.lk_window % 2 == 0:
             raise ValueError(f"AtomicConfig.lk_window must be odd, got {self.lk_window}")
-        _check_int("lk_levels", self.lk_levels, 0)
-        _check_float("track_max_error", self.track_max_error, 0.0, strict=True)
-        _check_float("foreground_min_flow", self.foreground_min_flow, 0.0)
-        _check_int("foreground_kernel", self.foreground_kernel, 1)
-        if self.dis_preset not in ("ultrafast", "fast", "medium"):
-            raise ValueError(
-                "AtomicConfig.dis_preset must be 'ultrafast', 'fast' or 'medium', "
-                f"got {self.dis_preset!r}"
-            )
-        _check_int("dis_refinement", self.dis_refinement, 0)
-        _check_int("dis_patch_stride", self.dis_patch_stride, 1)
 
     @property
     def tokens_per_frame(self) -> int:

@@ -27,7 +27,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from drp_envs.atomic.clip import ClipTracks, track_clip
 from drp_envs.atomic.config import AtomicConfig
-from drp_envs.atomic.flow import DISFlow, FlowEstimator
+from drp_envs.atomic.flow import FlowEstimator, make_flow
 from drp_envs.atomic.foreground import Foreground, MotionForeground
 from drp_envs.atomic.spec import ATOMIC_KEYS
 from drp_envs.atomic.tracker import PointTracker, make_tracker
@@ -67,12 +67,20 @@ def check_foreground(mask: np.ndarray | None, image_size: int) -> np.ndarray | N
     return mask if mask.dtype == np.bool_ else mask != 0
 
 
+def blank_background(frame: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``frame`` black outside ``mask`` dilated by one pixel (a new array): what the flow sees
+    with ``flow_on_foreground``, so that the scenery cannot pull the flow of the body."""
+    keep = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    return np.where(keep[..., None], frame, np.uint8(0))
+
+
 class AtomicActionExtractor:
     """Turns a stream of frames into atomic-action tokens, one step at a time.
 
     Args:
         config: extraction parameters (defaults: K=16, P=16, 64 x 64).
-        flow: dense flow model (default :class:`DISFlow`).
+        flow: dense flow model (default: the one ``config.flow`` names; with
+            ``flow="simulator"`` none, and every :meth:`step` must be given the flow).
         foreground: model for frames given without a mask (default :class:`MotionForeground`).
         tracker: point tracker (default: the one ``config.tracker`` names); unused in global
             mode.
@@ -101,7 +109,7 @@ class AtomicActionExtractor:
         self.config = cfg = config or AtomicConfig()
         if not isinstance(cfg, AtomicConfig):
             raise ValueError(f"config must be an AtomicConfig, got {type(cfg).__name__}")
-        self.flow = flow or DISFlow(cfg.dis_preset, cfg.dis_refinement, cfg.dis_patch_stride)
+        self.flow = flow or make_flow(cfg)
         self.foreground = foreground or MotionForeground(
             cfg.foreground_min_flow, cfg.foreground_kernel
         )
@@ -198,13 +206,36 @@ class AtomicActionExtractor:
     ) -> np.ndarray:
         """The flow model's flow ``prev -> frame``; with ``flow_on_foreground`` and both masks
         given, on the frames blanked outside their (dilated) masks."""
-        if self.config.flow_on_foreground and prev_fg is not None and next_fg is not None:
-            kernel = np.ones((3, 3), np.uint8)
-            keep0 = cv2.dilate(prev_fg.astype(np.uint8), kernel).astype(bool)
-            keep1 = cv2.dilate(next_fg.astype(np.uint8), kernel).astype(bool)
-            prev = np.where(keep0[..., None], prev, np.uint8(0))
-            frame = np.where(keep1[..., None], frame, np.uint8(0))
-        return self.flow(prev, frame)
+        pair = [None if m is None else m[None] for m in (prev_fg, next_fg)]
+        return self.estimate_flows(prev[None], frame[None], *pair)[0]
+
+    def estimate_flows(
+        self,
+        prevs: np.ndarray,
+        frames: np.ndarray,
+        prev_fgs: np.ndarray | None = None,
+        next_fgs: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """:meth:`estimate_flow` of N pairs (uint8 [N, H, W, 3], masks [N, H, W] or None):
+        float32 [N, H, W, 2]. A flow model with a ``batch`` method (the learned flow) gets the
+        N pairs in one call."""
+        if self.flow is None:
+            raise ValueError(
+                "AtomicConfig.flow is 'simulator': there is no estimator, so the exact flow "
+                "must be given to step() (an environment's atomic_source='simulator' does it; "
+                "videos need flow='dis' or 'learned')"
+            )
+        n, s = len(prevs), self.config.image_size
+        if n == 0:
+            return np.zeros((0, s, s, 2), np.float32)
+        if self.config.flow_on_foreground and prev_fgs is not None and next_fgs is not None:
+            prevs = np.stack([blank_background(a, m) for a, m in zip(prevs, prev_fgs, strict=True)])
+            frames = np.stack(
+                [blank_background(b, m) for b, m in zip(frames, next_fgs, strict=True)]
+            )
+        if hasattr(self.flow, "batch"):
+            return self.flow.batch(prevs, frames)
+        return np.stack([self.flow(a, b) for a, b in zip(prevs, frames, strict=True)])
 
     def _local_tokens(
         self, flow: np.ndarray, positions: np.ndarray, valid: np.ndarray
@@ -245,25 +276,29 @@ def clip_tracks(
     ``foreground``: bool [T, S, S], or None for the extractor's motion foreground (frame t from
     the flow t -> t+1, the last frame from the flow back to the one before).
     """
-    masks = [None] * len(frames) if foreground is None else list(foreground)
     s = extractor.config.image_size
-    frames = [check_frame(f, s) for f in frames]
-    masks = [check_foreground(m, s) for m in masks]
-    forward, backward = [], []
-    for t in range(len(frames) - 1):
-        for out, (a, b, ma, mb) in (
-            (forward, (frames[t], frames[t + 1], masks[t], masks[t + 1])),
-            (backward, (frames[t + 1], frames[t], masks[t + 1], masks[t])),
-        ):
-            flow = np.asarray(extractor.estimate_flow(a, b, ma, mb), np.float32)
-            if flow.shape != (s, s, 2):
-                raise ValueError(
-                    f"flow estimator {type(extractor.flow).__name__} must return "
-                    f"[{s}, {s}, 2], got {flow.shape}"
-                )
-            out.append(np.clip(flow, -s, s))
-    fwd = np.stack(forward) if forward else np.zeros((0, s, s, 2), np.float32)
-    bwd = np.stack(backward) if backward else fwd
+    frames = np.stack([check_frame(f, s) for f in frames])
+    if foreground is None:
+        firsts = seconds = None
+    else:
+        masks = np.stack([check_foreground(m, s) for m in foreground])
+        firsts = np.concatenate([masks[:-1], masks[1:]])
+        seconds = np.concatenate([masks[1:], masks[:-1]])
+    # Forward t -> t+1 and backward t+1 -> t, all in one call to the flow model.
+    both = extractor.estimate_flows(
+        np.concatenate([frames[:-1], frames[1:]]),
+        np.concatenate([frames[1:], frames[:-1]]),
+        firsts,
+        seconds,
+    )
+    both = np.asarray(both, np.float32)
+    if both.shape != (2 * (len(frames) - 1), s, s, 2):
+        raise ValueError(
+            f"flow estimator {type(extractor.flow).__name__} must return "
+            f"[{s}, {s}, 2] flows, got {both.shape[1:]}"
+        )
+    np.clip(both, -s, s, out=both)
+    fwd, bwd = both[: len(frames) - 1], both[len(frames) - 1 :]
     if foreground is None:
         fg = [extractor.foreground(frames[t], frames[t + 1], fwd[t]) for t in range(len(fwd))]
         last = len(frames) - 1
@@ -274,7 +309,7 @@ def clip_tracks(
         )
         fg = np.stack(fg)
     else:
-        fg = np.stack(masks)
+        fg = masks
     return track_clip(fwd, bwd, fg, extractor.config, seed), fwd
 
 

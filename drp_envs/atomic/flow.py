@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import cv2
 import numpy as np
+
+if TYPE_CHECKING:
+    from drp_envs.atomic.config import AtomicConfig
 
 _DIS_PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -19,10 +22,25 @@ class FlowEstimator(Protocol):
 
     ``flow[y, x] = (dx, dy)``: the pixel at (x, y) of ``prev_rgb`` moves to
     (x + dx, y + dy) in ``next_rgb``, in pixels. Return a new array each call: the extractor
-    clips it in place.
+    clips it in place. An estimator may also offer ``batch(prev_rgb [N, H, W, 3], next_rgb)
+    -> flow [N, H, W, 2]``; the extractor then hands it many pairs at once (a clip's forward and
+    backward flows in ``drp extract``), as :class:`~drp_envs.atomic.LearnedFlow` does.
     """
 
     def __call__(self, prev_rgb: np.ndarray, next_rgb: np.ndarray) -> np.ndarray: ...
+
+
+def make_flow(config: AtomicConfig) -> FlowEstimator | None:
+    """The estimator ``config.flow`` names: :class:`DISFlow` with the ``dis_*`` settings, the
+    shipped :class:`~drp_envs.atomic.learned_flow.LearnedFlow`, or None for ``"simulator"``
+    (the caller gives the exact flow)."""
+    if config.flow == "learned":
+        from drp_envs.atomic.learned_flow import LearnedFlow
+
+        return LearnedFlow()
+    if config.flow == "simulator":
+        return None
+    return DISFlow(config.dis_preset, config.dis_refinement, config.dis_patch_stride)
 
 
 class DISFlow:
