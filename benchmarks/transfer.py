@@ -29,6 +29,11 @@ Run::
     MUJOCO_GL=egl python benchmarks/transfer.py world-model --envs DRP/WalkerRun-v0 \\
         --runs drp no-pre scratch ipv apv --seeds 0 1 2 --updates 300
     MUJOCO_GL=egl python benchmarks/transfer.py probe --quick   # seconds: the test's form
+    MUJOCO_GL=egl python benchmarks/transfer.py control   # the in-domain positive control
+
+``control`` pre-trains a diagnostic bundle on videos of the target bodies themselves (from
+episodes of their own seeds) with the shipped ``drp-small-sim`` recipe: a yardstick that cannot
+rank it above random init measures nothing. It is never shipped or reported as DRP.
 
 A run spec of ``world-model`` is ``[label=]variant[@weights][+field=value...]``, e.g.
 ``drp-dec=drp+decoder_init=pretrained`` or ``in-domain=drp@runs/pretrain-in-domain/pretrained``.
@@ -143,21 +148,40 @@ def _random_like(model_config: Any, seed: int) -> torch.nn.Module:
     return DRPModel(model_config)
 
 
+def model_label(name: str) -> str:
+    """A bundle's row label: a shipped name as is, a folder by its path."""
+    return str(Path(name)) if Path(name).exists() else name
+
+
 def run_probes(envs: list[str], models: list[str], random_seeds: list[int], spec_kw: dict,
-               progress: bool = True, data_dir: str | Path = DEFAULT_DIR) -> dict[str, Any]:
+               progress: bool = True, data_dir: str | Path = DEFAULT_DIR,
+               out: Path | None = None) -> dict[str, Any]:
     """Probe scores {env: {model label: {feature: {group: R^2}}}} of every model on every env.
     Random-init rows are labelled ``random <bundle>`` and hold the mean over ``random_seeds``
-    with each seed's score under ``seeds``."""
+    with each seed's score under ``seeds``. With ``out``, each (env, bundle)'s rows are stored
+    under ``out/probe-runs/`` and read back by a later call with the same settings."""
     from drp_models import load_pretrained, read_pretrained
+    from drp_models.runtime.atomic_write import write_text
 
     bundles = {name: read_pretrained(name) for name in models}
     results: dict[str, Any] = {}
     for env_id in envs:
         spec = DataSpec(env_id, **spec_kw)
-        data = load(spec, data_dir, progress=progress)
+        data = None
         results[env_id] = {}
         for name, info in bundles.items():
-            label = Path(name).name if Path(name).exists() else name
+            label = model_label(name)
+            key = {"env": env_id, "bundle": str(info.folder), "data": spec_kw,
+                   "random_seeds": list(random_seeds)}
+            slug = f"{env_id.removeprefix('DRP/')}-{label}".replace("/", "_")
+            path = None if out is None else out / "probe-runs" / f"{slug}.json"
+            if path is not None and path.is_file():
+                stored = json.loads(path.read_text())
+                if stored.get("key") == key:
+                    results[env_id].update(stored["rows"])
+                    continue
+            if data is None:
+                data = load(spec, data_dir, progress=progress)
             rows = {label: [load_pretrained(info, device="cpu")]}
             rows[f"random {label}"] = [_random_like(info.config, s) for s in random_seeds]
             for row, nets in rows.items():
@@ -173,6 +197,9 @@ def run_probes(envs: list[str], models: list[str], random_seeds: list[int], spec
                     z = mean["z"]
                     print(f"{env_id:32s} {row:34s} z: pos {z['positions']:+.3f} vel "
                           f"{z['velocities']:+.3f}", flush=True)
+            if path is not None:
+                write_text(path, json.dumps({"key": key, "rows": {
+                    r: results[env_id][r] for r in rows}}) + "\n")
     return results
 
 
@@ -358,6 +385,31 @@ def train_world_model(env_id: str, run: RunSpec, seed: int, spec: DataSpec, upda
             "seconds": round(seconds, 1), "curve": curve}
 
 
+def cached_world_model(out: Path, env_id: str, run: RunSpec, seed: int, spec: DataSpec,
+                       updates: int, evals: int, preset: str, progress: bool,
+                       data_dir: str | Path) -> dict[str, Any]:
+    """:func:`train_world_model`, its result stored under ``out/runs/`` and read back by a
+    later call with the same settings (an interrupted benchmark resumes run by run)."""
+    from dataclasses import asdict
+
+    from drp_models.runtime.atomic_write import write_text
+
+    key = {"env": env_id, "run": asdict(run), "seed": seed, "data": asdict(spec),
+           "updates": updates, "evals": evals, "preset": preset}
+    slug = f"{env_id.removeprefix('DRP/')}-{run.label}-seed{seed}".replace("/", "_")
+    path = out / "runs" / f"{slug}.json"
+    if path.is_file():
+        stored = json.loads(path.read_text())
+        if stored.get("key") == key:
+            if progress:
+                print(f"  stored: {env_id} {run.label} seed {seed}", flush=True)
+            return stored["result"]
+    result = train_world_model(env_id, run, seed, spec, updates, evals, preset, progress,
+                               data_dir)
+    write_text(path, json.dumps({"key": key, "result": result}) + "\n")
+    return result
+
+
 WM_METRICS = ("image_nll", "reward_se", "open_loop_1", "open_loop_5", "open_loop_15")
 
 
@@ -415,6 +467,46 @@ def plot_world_model(results: list[dict[str, Any]], out: Path) -> Path:
     return out
 
 
+# ------------------------------------------------------------------------ the positive control
+CONTROL_RECIPE = ("--preset", "small", "--steps", "3000", "--batch-size", "16", "--schedule",
+                  "sequential", "--deconstruct-fraction", "0.16667", "--save-every", "250",
+                  "--log-every", "10", "--seed", "0")
+
+
+def control_sources() -> tuple:
+    """The evaluation targets themselves as corpus sources: walker run, hopper stand, cheetah
+    run (visuals randomized as DMCR does) and the six Meta-World targets (stride 3)."""
+    from drp_envs.registration import DMCR_TASKS, METAWORLD_TASKS
+    from drp_envs.sim_corpus import Source
+
+    dmc = tuple(Source(f"dmc-{d}-{t}", "dmc", t, d) for d, t in DMCR_TASKS.values())
+    mw = tuple(Source(f"mw-{t.removesuffix('-v3')}", "metaworld", t, frame_stride=3)
+               for t in METAWORLD_TASKS.values())
+    return dmc + mw
+
+
+def build_control(out: Path, videos_per_source: int = 16, frames: int = 60, seed: int = 100,
+                  progress: bool = True) -> Path:
+    """The positive control: a bundle pre-trained IN-DOMAIN (videos of the target bodies, from
+    episodes of their own seeds, never the benchmark's) with the recipe of the shipped
+    ``drp-small-sim``. Diagnostic only: never shipped or reported as DRP. Each stage resumes
+    (the corpus skips finished videos, ``drp pretrain`` resumes its run folder)."""
+    import subprocess
+
+    from drp_models.data.sim_videos import render_corpus
+
+    corpus, cache, run = out / "corpus", out / "cache", out / "pretrain"
+    render_corpus(corpus, videos_per_source=videos_per_source, frames=frames, seed=seed,
+                  sources=control_sources(), progress=progress, allow_targets=True)
+    drp = [sys.executable, "-m", "agents.cli"]
+    quiet = [] if progress else ["--quiet"]
+    subprocess.run([*drp, "extract", "--data", str(corpus), "--out", str(cache), *quiet],
+                   check=True, cwd=ROOT)
+    subprocess.run([*drp, "pretrain", "--data", str(cache), "--logdir", str(run),
+                    *CONTROL_RECIPE, *quiet], check=True, cwd=ROOT)
+    return run / "pretrained"
+
+
 # ------------------------------------------------------------------------------------ CLI
 def _write(out: Path, name: str, payload: Any, table: str) -> None:
     from drp_models.runtime.atomic_write import write_text
@@ -448,7 +540,15 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--updates", type=int, default=300)
     w.add_argument("--evals", type=int, default=10)
     w.add_argument("--preset", default="small")
+    c = sub.add_parser("control", parents=[common],
+                       help="build the in-domain positive-control bundle (about an hour here)")
+    c.add_argument("--videos-per-source", type=int, default=16)
     args = parser.parse_args(argv)
+    if args.part == "control":
+        bundle = build_control(Path(args.out) / "control", args.videos_per_source,
+                               progress=not args.quiet)
+        print(f"positive-control bundle: {bundle}\n{command_line()}")
+        return 0
 
     envs = [e for e in args.envs.split(",") if e]
     spec_kw = {"episodes": args.episodes, "fit_episodes": args.fit_episodes,
@@ -467,8 +567,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.part == "probe":
         models = [m for m in args.models.split(",") if m]
         results = run_probes(envs, models, args.random_seeds, spec_kw, not args.quiet,
-                             args.data_dir)
-        labels = [Path(m).name if Path(m).exists() else m for m in models]
+                             args.data_dir, out)
+        labels = [model_label(m) for m in models]
         verdicts = [probe_verdict(results, label) for label in labels]
         table = probe_table(results) + "\n\n" + "\n".join(f"- {v}" for v in verdicts)
         _write(out, "probe", {"command": command_line(), "data": spec_kw, "results": results},
@@ -489,9 +589,9 @@ def main(argv: list[str] | None = None) -> int:
             spec = DataSpec(env_id, **spec_kw)
             for run in runs:
                 for seed in args.seeds:
-                    results.append(train_world_model(env_id, run, seed, spec, args.updates,
-                                                     args.evals, args.preset,
-                                                     not args.quiet, args.data_dir))
+                    results.append(cached_world_model(
+                        out, env_id, run, seed, spec, args.updates, args.evals, args.preset,
+                        not args.quiet, args.data_dir))
         table = world_model_table(results)
         _write(out, "world_model", {"command": command_line(), "data": spec_kw,
                                     "results": results}, table)

@@ -135,6 +135,28 @@ def test_world_model_transfer_trains_and_evaluates_on_held_out_episodes(walker, 
                                                    "open_loop_5", "open_loop_15"))
 
 
+def test_a_finished_world_model_run_is_read_back_not_retrained(walker, tmp_path, monkeypatch):
+    import benchmarks.transfer as transfer
+
+    spec, _ = walker
+    calls = []
+
+    def fake_train(*args):
+        calls.append(args)
+        return {"curve": [{"update": 0}], "seed": args[2]}
+
+    monkeypatch.setattr(transfer, "train_world_model", fake_train)
+    run = RunSpec("scratch", "scratch")
+    first = transfer.cached_world_model(tmp_path, "DRP/WalkerRun-v0", run, 0, spec, 2, 2,
+                                        "tiny", False, tmp_path)
+    again = transfer.cached_world_model(tmp_path, "DRP/WalkerRun-v0", run, 0, spec, 2, 2,
+                                        "tiny", False, tmp_path)
+    assert first == again and len(calls) == 1
+    transfer.cached_world_model(tmp_path, "DRP/WalkerRun-v0", run, 0, spec, 3, 2, "tiny",
+                                False, tmp_path)  # other settings: trained again
+    assert len(calls) == 2
+
+
 def test_held_out_evaluation_is_deterministic_and_sees_the_replays_quantised_flow(walker):
     from agents import Finetuner
 
@@ -151,3 +173,18 @@ def test_held_out_evaluation_is_deterministic_and_sees_the_replays_quantised_flo
     finally:
         ft.close()
     assert a == b
+
+
+def test_the_positive_control_renders_the_targets_only_when_asked(tmp_path):
+    from benchmarks.transfer import control_sources
+    from drp_envs.registration import ENV_IDS
+    from drp_models.data.sim_videos import render_corpus
+
+    sources = control_sources()
+    assert len(sources) == len(ENV_IDS)
+    walker = [s for s in sources if s.domain == "walker"]
+    with pytest.raises(ValueError, match="evaluation target"):
+        render_corpus(tmp_path / "no", 1, 3, sources=walker, progress=False)
+    paths = render_corpus(tmp_path / "yes", 1, 3, sources=walker, progress=False,
+                          allow_targets=True)
+    assert len(paths) == 1 and paths[0].is_file()
