@@ -122,6 +122,46 @@ def latent_features(model: torch.nn.Module, data: dict[str, np.ndarray], chunk: 
     return out
 
 
+@torch.no_grad()
+def zero_shot_dynamics(model: torch.nn.Module, data: dict[str, np.ndarray], seed: int = 0
+                       ) -> dict[str, float]:
+    """The pre-trained latent dynamics model itself on the held-out episodes, untrained on the
+    task: its image NLL (less the Gaussian constant) on the posterior, the KL between posterior
+    and prior per step, and its 5-step open-loop error (its prior rolled forward with its own
+    a^agg from every 5th step), all per frame."""
+    from drp_models.networks import preprocess
+    from drp_models.rssm import categorical_kl
+
+    torch.manual_seed(seed)
+    model = model.eval()
+    dyn = model.dynamics
+    pixels = torch.as_tensor(data["pixels"])
+    b, length = pixels.shape[:2]
+    step = torch.arange(length).expand(b, length)
+    first = step == 0
+    a_agg = None
+    if model.config.action_source == "mat":
+        positions, segments = episode_blocks(step, first, AGG_WINDOW)
+        a_agg = model.mae.aggregate(_tokens(data, slice(None)), positions, segments)
+    post, prior = dyn.observe(pixels, a_agg, first)
+    target = preprocess(pixels)
+
+    def error(mean: torch.Tensor, frames: torch.Tensor) -> float:
+        return float(0.5 * ((mean.float() - frames) ** 2).sum((-3, -2, -1)).mean())
+
+    out = {"image_nll": error(dyn.decode(dyn.rssm.feature(post), pixels), target),
+           "kl": float(categorical_kl(post.logits, prior.logits)[:, 1:].mean())}
+    errors = []
+    for t0 in range(1, length - 5, OPEN_LOOP_EVERY):
+        state = post.index((slice(None), t0))
+        for h in range(1, 6):
+            state = dyn.rssm.img_step(state, None if a_agg is None else a_agg[:, t0 + h])
+        pred = dyn.decode(dyn.rssm.feature(state).unsqueeze(1), pixels)[:, 0]
+        errors.append(error(pred, target[:, t0 + 5]))
+    out["open_loop_5"] = float(np.mean(errors))
+    return out
+
+
 def probe_scores(features: np.ndarray, data: dict[str, np.ndarray], spec: DataSpec
                  ) -> dict[str, float]:
     """Held-out R^2 (mean over scored columns) of a ridge probe from ``features`` [E, L, F] to
@@ -172,7 +212,7 @@ def run_probes(envs: list[str], models: list[str], random_seeds: list[int], spec
         for name, info in bundles.items():
             label = model_label(name)
             key = {"env": env_id, "bundle": str(info.folder), "data": spec_kw,
-                   "random_seeds": list(random_seeds)}
+                   "random_seeds": list(random_seeds), "version": 2}
             slug = f"{env_id.removeprefix('DRP/')}-{label}".replace("/", "_")
             path = None if out is None else out / "probe-runs" / f"{slug}.json"
             if path is not None and path.is_file():
@@ -184,9 +224,11 @@ def run_probes(envs: list[str], models: list[str], random_seeds: list[int], spec
                 data = load(spec, data_dir, progress=progress)
             rows = {label: [load_pretrained(info, device="cpu")]}
             rows[f"random {label}"] = [_random_like(info.config, s) for s in random_seeds]
+            _, held = split(data, spec)
             for row, nets in rows.items():
-                scores = [{k: probe_scores(v, data, spec)
-                           for k, v in latent_features(net, data).items()} for net in nets]
+                scores = [{**{k: probe_scores(v, data, spec)
+                              for k, v in latent_features(net, data).items()},
+                           "dynamics": zero_shot_dynamics(net, held)} for net in nets]
                 mean = {k: {g: float(np.mean([s[k][g] for s in scores])) for g in scores[0][k]}
                         for k in scores[0]}
                 entry: dict[str, Any] = {**mean}
@@ -206,7 +248,8 @@ def run_probes(envs: list[str], models: list[str], random_seeds: list[int], spec
 def probe_table(results: dict[str, Any]) -> str:
     """Markdown: one row per env and model, R^2 of z_t and a^agg per target group."""
     lines = ["| env | model | z_t positions | z_t velocities | a^agg positions | "
-             "a^agg velocities |", "|---|---|---|---|---|---|"]
+             "a^agg velocities | zero-shot image NLL | KL | open-loop 5 |",
+             "|---|---|---|---|---|---|---|---|---|"]
 
     def cell(entry: dict, feature: str, group: str) -> str:
         if feature not in entry:
@@ -219,8 +262,10 @@ def probe_table(results: dict[str, Any]) -> str:
 
     for env_id, rows in results.items():
         for label, entry in rows.items():
+            dyn = entry["dynamics"]
             lines.append(f"| {env_id} | {label} | " + " | ".join(
-                cell(entry, f, g) for f in ("z", "agg") for g in GROUPS) + " |")
+                cell(entry, f, g) for f in ("z", "agg") for g in GROUPS)
+                + f" | {dyn['image_nll']:.1f} | {dyn['kl']:.2f} | {dyn['open_loop_5']:.1f} |")
     return "\n".join(lines)
 
 
@@ -468,8 +513,10 @@ def plot_world_model(results: list[dict[str, Any]], out: Path) -> Path:
 
 
 # ------------------------------------------------------------------------ the positive control
-CONTROL_RECIPE = ("--preset", "small", "--steps", "3000", "--batch-size", "16", "--schedule",
-                  "sequential", "--deconstruct-fraction", "0.16667", "--save-every", "250",
+# the recipe of the shipped drp-small-sim (its model card), float32 and every frame decoded
+CONTROL_RECIPE = ("--preset", "small", "--no-cpu-bf16", "--decode-fraction", "1.0",
+                  "--steps", "3000", "--batch-size", "16", "--schedule", "sequential",
+                  "--deconstruct-fraction", "0.16667", "--save-every", "250",
                   "--log-every", "10", "--seed", "0")
 
 

@@ -14,6 +14,7 @@ from benchmarks.transfer import (
     latent_features,
     probe_scores,
     train_world_model,
+    zero_shot_dynamics,
 )
 from benchmarks.transfer_data import DataSpec, build, load, split, state_names
 
@@ -188,3 +189,20 @@ def test_the_positive_control_renders_the_targets_only_when_asked(tmp_path):
     paths = render_corpus(tmp_path / "yes", 1, 3, sources=walker, progress=False,
                           allow_targets=True)
     assert len(paths) == 1 and paths[0].is_file()
+
+
+def test_zero_shot_dynamics_scores_a_model_on_held_out_episodes(walker):
+    from drp_models import DRPModel
+    from drp_models.config import get_preset
+
+    spec, data = walker
+    _, held = split(data, spec)
+    torch.manual_seed(0)
+    model = DRPModel(get_preset("small"))
+    a = zero_shot_dynamics(model, held)
+    assert a == zero_shot_dynamics(model, held)  # seeded
+    assert set(a) == {"image_nll", "kl", "open_loop_5"}
+    # a random decoder's mean is near 0 (grey): its error is about half the frames' energy
+    x = held["pixels"].astype(np.float64) / 255.0 - 0.5
+    energy = 0.5 * (x ** 2).sum(axis=(-3, -2, -1)).mean()
+    assert 0.3 * energy < a["image_nll"] < 3 * energy and a["kl"] >= 0
