@@ -9,11 +9,11 @@
 """
 
 import drp_envs  # noqa: F401  (registers the DRP/* ids)
-from agents.config import FinetuneConfig
-from agents.evaluation import random_policy, run_episodes
-from agents.finetuner import Finetuner
-from agents.policy import ActorPolicy, ActorState
-from agents.variants import VARIANTS, Variant, get_variant
+from agents.model.config import FinetuneConfig
+from agents.model.variants import VARIANTS, Variant, get_variant
+from agents.run.evaluation import random_policy, run_episodes
+from agents.run.finetuner import Finetuner
+from agents.run.policy import ActorPolicy, ActorState
 
 __all__ = [
     "VARIANTS",

@@ -3,7 +3,7 @@
 DRP's premise is that a^agg, recomposed from the atomic actions of a few frames, stands for the
 action that moved the scene. This script tests that on the fine-tuning environments themselves:
 it rolls out uniform random actions, computes every step's a^agg with fine-tuning's block rule
-(``agents.aggregation``: blocks of 25 steps from the episode start, positions from the block
+(``agents.model.aggregation``: blocks of 25 steps from the episode start, positions from the block
 start) and fits a ridge regression from a^agg at step t+1 (whose newest tokens are the flow
 o_t -> o_{t+1}; column @0) or at step t+2 (@1: a body answers an action partly in the next
 step, e.g. Meta-World's hand follows its mocap target with a lag) to the action a_t.
@@ -49,7 +49,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import drp_envs  # noqa: E402,F401  (registers the DRP/* ids)
-from agents.aggregation import episode_blocks  # noqa: E402
+from agents.model.aggregation import episode_blocks  # noqa: E402
 from benchmarks.probing import ridge_r2  # noqa: E402
 from drp_envs.atomic import ATOMIC_KEYS  # noqa: E402
 from drp_models import DRPModel, load_pretrained  # noqa: E402

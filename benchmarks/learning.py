@@ -23,7 +23,7 @@ settings instead of being recomputed. The wall-time column counts only runs trai
 that stored them ("-" for runs an earlier call had finished).
 
 Pre-trained weights: each variant loads the shipped weights it is defined with
-(``agents.variants``: ``drp`` drp-small-sim, ``ipv`` ipv-small-sim, ...); ``--pretrained
+(``agents.model.variants``: ``drp`` drp-small-sim, ``ipv`` ipv-small-sim, ...); ``--pretrained
 VARIANT=PATH`` replaces them.
 
 Run::
@@ -69,7 +69,7 @@ def run_dir(args: argparse.Namespace, task: str, variant: str, seed: int) -> Pat
 
 
 def weights_for(args: argparse.Namespace, variant: str) -> str | None:
-    from agents.variants import get_variant
+    from agents.model.variants import get_variant
 
     v = get_variant(variant)
     if not v.pretrained:
@@ -89,7 +89,7 @@ def finetune_command(args: argparse.Namespace, task: str, variant: str, seed: in
     """The ``drp finetune`` command line of one run."""
     from drp_models.runtime.checkpoint import list_checkpoints
 
-    cmd = [sys.executable, "-m", "agents.cli", "finetune", "--env", task, "--variant", variant,
+    cmd = [sys.executable, "-m", "agents.apps.cli", "finetune", "--env", task, "--variant", variant,
            "--steps", str(args.steps), "--seed", str(seed),
            "--logdir", str(run_dir(args, task, variant, seed)), "--preset", args.preset,
            "--eval-episodes", str(args.eval_episodes), "--quiet"]
@@ -165,8 +165,8 @@ def run_one(args: argparse.Namespace, task: str, variant: str, seed: int) -> dic
 def random_baseline(args: argparse.Namespace, task: str, seed: int) -> dict:
     """A uniform random policy on the episodes the final evaluation of ``seed`` uses."""
     import drp_envs  # noqa: F401
-    from agents.driver import make_env
-    from agents.evaluation import random_policy, run_episodes
+    from agents.run.driver import make_env
+    from agents.run.evaluation import random_policy, run_episodes
 
     env = make_env(task, max_episode_steps=args.episode_steps)
     try:
@@ -225,7 +225,7 @@ def curve_area(args: argparse.Namespace, task: str, variant: str, seed: int, met
     """The area under a run's evaluation curve divided by its span of env steps (a mean score
     over training: 1.0 for a run at success rate 1 from its first evaluation); None without
     two evaluations."""
-    from agents.plotting import run_curve
+    from agents.apps.plotting import run_curve
 
     x, y = run_curve(run_dir(args, task, variant, seed), metric)
     if len(x) < 2:
@@ -368,7 +368,7 @@ def plot_task(args: argparse.Namespace, task: str, variants: list[str], seeds: l
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from agents.plotting import aggregate, run_curve
+    from agents.apps.plotting import aggregate, run_curve
 
     metaworld = any(r.get("success_rate") is not None for r in randoms.values())
     panels = [("eval/return", "mean evaluation return")]
@@ -404,7 +404,7 @@ def plot_task(args: argparse.Namespace, task: str, variants: list[str], seeds: l
 
 
 def main(argv: list[str] | None = None) -> int:
-    from agents.variants import VARIANTS
+    from agents.model.variants import VARIANTS
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--variants", default="drp,scratch",

@@ -63,7 +63,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from agents.aggregation import episode_blocks  # noqa: E402
+from agents.model.aggregation import episode_blocks  # noqa: E402
 from benchmarks.probing import probe  # noqa: E402
 from benchmarks.transfer_data import DEFAULT_DIR, DataSpec, load, split  # noqa: E402
 from drp_envs.atomic import ATOMIC_KEYS  # noqa: E402
@@ -262,7 +262,7 @@ class RunSpec:
             if not eq or not key:
                 raise ValueError(f"run spec {text!r}: {item!r} is not field=value")
             overrides[key] = value
-        from agents.variants import get_variant
+        from agents.model.variants import get_variant
 
         get_variant(variant)  # ValueError naming the valid variants
         return cls(label or rest, variant, weights or None, overrides)
@@ -285,7 +285,7 @@ def fill_replay(replay, data: dict[str, np.ndarray]) -> None:
 def held_out_batch(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The held-out episodes as one replay-like batch [E, L + 1, ...], the flow through the
     replay's int8 quantisation as training sees it."""
-    from agents.replay import dequantize_flow, quantize_flow
+    from agents.run.replay import dequantize_flow, quantize_flow
 
     codes, scale = quantize_flow(data["atomic_flow"].astype(np.float32))
     batch = {k: data[k] for k in ("pixels", "atomic_coords", "action", "reward")}

@@ -159,7 +159,7 @@ class ModelConfig:
 
 # The paper's ablations of the pre-trained model (Section 11.1 and the main paper), each as the
 # assignments (drp_models.overrides) that switch it on: `drp pretrain --ablation NAME`, and the
-# fine-tuning variants of the same names (agents/variants.py), read them here.
+# fine-tuning variants of the same names (agents/model/variants.py), read them here.
 ABLATIONS: dict[str, dict[str, Any]] = {
     "no-coord-emb": {"dae.use_coord_emb": False},  # DRP w/o Coord. Emb.
     "no-temp-emb": {"dae.use_temp_emb": False},  # DRP w/o Temp. Emb.

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 import drp_models.runtime.atomic_write as aw
-from agents.replay import ReplayBuffer
+from agents.run.replay import ReplayBuffer
 from drp_models.runtime.atomic_write import (
     FileWriteError,
     atomic_path,

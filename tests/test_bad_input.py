@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.cli import build_parser, main
+from agents.apps.cli import build_parser, main
 from drp_envs.atomic import AtomicConfig
 from drp_models.data.extract import extract_corpus
 from drp_models.data.shards import META_FILE, SHARD_GLOB
@@ -201,7 +201,7 @@ def test_extract_quiet_on_unreadable_videos_still_says_why(ws, capsys, tmp_path)
 
 def _drp(*argv: str, timeout: int = 300) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
-    return subprocess.run([sys.executable, "-m", "agents.cli", *argv], cwd=REPO, env=env,
+    return subprocess.run([sys.executable, "-m", "agents.apps.cli", *argv], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -242,7 +242,7 @@ RUN = dict(variant="scratch", preset="tiny", seq_len=4, prefill=6, warmup_update
 
 
 def test_a_second_finetuner_on_a_held_folder_is_refused_and_overwrites_nothing(tmp_path):
-    from agents.finetuner import Finetuner
+    from agents.run.finetuner import Finetuner
     from drp_models.runtime.run_lock import RunLockedError
 
     logdir = tmp_path / "run"
@@ -263,7 +263,7 @@ def test_a_second_finetuner_on_a_held_folder_is_refused_and_overwrites_nothing(t
 
 
 def test_take_over_moves_the_folder_and_the_old_run_stops_writing(tmp_path):
-    from agents.finetuner import Finetuner
+    from agents.run.finetuner import Finetuner
     from drp_models.runtime.run_lock import RunLockedError
 
     logdir = tmp_path / "run"
@@ -281,7 +281,7 @@ def test_take_over_moves_the_folder_and_the_old_run_stops_writing(tmp_path):
 
 
 def test_a_finetuner_left_to_the_garbage_collector_gives_its_folder_back(tmp_path):
-    from agents.finetuner import Finetuner
+    from agents.run.finetuner import Finetuner
 
     logdir = tmp_path / "run"
     Finetuner.from_env("DRP/Reach-v0", logdir=logdir, seed=0, **RUN).train(8, progress=False)
@@ -327,7 +327,7 @@ def test_pretrain_says_when_it_resumes(ws, tmp_path, capsys):
     ({"num_envs": 0}, "num_envs must be an int >= 1, got 0"),
 ])
 def test_finetuner_from_env_refuses_bad_values_before_making_anything(tmp_path, kwargs, needle):
-    from agents.finetuner import Finetuner
+    from agents.run.finetuner import Finetuner
 
     with pytest.raises(ValueError, match=needle):
         Finetuner.from_env("DRP/Reach-v0", variant="scratch", preset="tiny",
@@ -338,7 +338,7 @@ def test_finetuner_from_env_refuses_bad_values_before_making_anything(tmp_path, 
 def test_an_evaluation_video_path_is_checked_before_the_first_episode(ws):
     import gymnasium as gym
 
-    from agents.evaluation import run_episodes
+    from agents.run.evaluation import run_episodes
 
     env = gym.make("DRP/Reach-v0")
     calls = []
@@ -358,7 +358,7 @@ def test_an_evaluation_video_path_is_checked_before_the_first_episode(ws):
 
 
 def test_a_run_refused_after_its_folder_was_made_leaves_no_folder(tmp_path):
-    from agents.finetuner import Finetuner
+    from agents.run.finetuner import Finetuner
 
     with pytest.raises(ValueError, match="CartPole-v1"):  # no pixels: found once the env is made
         Finetuner.from_env("CartPole-v1", variant="scratch", preset="tiny",

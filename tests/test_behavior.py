@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from agents.behavior import ActorCritic, lambda_return
-from agents.config import FinetuneConfig
-from agents.variants import get_variant
-from agents.world_model import WorldModel
+from agents.model.behavior import ActorCritic, lambda_return
+from agents.model.config import FinetuneConfig
+from agents.model.variants import get_variant
+from agents.model.world_model import WorldModel
 
 
 def test_lambda_return_hand_computed():

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from agents.cli import build_parser, main
-from agents.variants import VARIANTS
+from agents.apps.cli import build_parser, main
+from agents.model.variants import VARIANTS
 from drp_models.overrides import parse_assignments
 from drp_models.runtime.run_folder import RunLogger
 

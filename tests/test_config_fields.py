@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from agents.config import FinetuneConfig
+from agents.model.config import FinetuneConfig
 from drp_envs.atomic import AtomicConfig
 from drp_envs.config_fields import PositiveInt, field_specs, undeclared_fields
 from drp_models.config import DAEConfig, ImageConfig, ModelConfig, RSSMConfig

@@ -16,10 +16,10 @@ def test_default_device_is_the_gpu():
 
 
 def test_finetune_update_under_bf16_autocast_with_the_intrinsic_bonus():
-    from agents.behavior import ActorCritic
-    from agents.config import FinetuneConfig
-    from agents.variants import get_variant
-    from agents.world_model import WorldModel
+    from agents.model.behavior import ActorCritic
+    from agents.model.config import FinetuneConfig
+    from agents.model.variants import get_variant
+    from agents.model.world_model import WorldModel
     from drp_models.config import get_preset
     from drp_models.model import DRPModel
     from tests.test_world_model import make_batch
@@ -52,7 +52,7 @@ def test_pretrain_losses_under_autocast():
 
 
 def test_flow_codes_dequantised_on_the_gpu_match_the_cpu():
-    from agents.replay import dequantize_flow, quantize_flow
+    from agents.run.replay import dequantize_flow, quantize_flow
 
     flow = np.random.default_rng(0).normal(size=(3, 16, 16, 16, 2)).astype(np.float32)
     codes, scale = quantize_flow(flow)

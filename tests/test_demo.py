@@ -10,7 +10,7 @@ import matplotlib
 import numpy as np
 import pytest
 
-from agents.demo import add_command, curve_points, learning_curve_figure, run_demo
+from agents.apps.demo import add_command, curve_points, learning_curve_figure, run_demo
 from drp_models.runtime.run_folder import METRICS_FILE
 
 matplotlib.use("Agg")
@@ -20,7 +20,7 @@ TINY = dict(preset="tiny", seq_len=6, replay_capacity=2000, episode_steps=20,
             warmup_updates=1)
 ENV = "DRP/WalkerRun-v0"  # its frames differ by reset seed (the video test tells them apart)
 EVAL_SEED = 10_000  # run_demo's evaluation episodes start at 10_000 + seed
-SCALE = 4  # evaluation videos are upscaled 4 x (agents.evaluation.write_video)
+SCALE = 4  # evaluation videos are upscaled 4 x (agents.run.evaluation.write_video)
 
 
 @pytest.fixture(scope="module")

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from agents.aggregation import BlockWindows, episode_blocks, sequence_blocks
-from agents.behavior import ActorCritic, ReturnNormalizer
-from agents.config import FinetuneConfig
-from agents.replay import ReplayBuffer
-from agents.variants import get_variant
-from agents.world_model import WorldModel
+from agents.model.aggregation import BlockWindows, episode_blocks, sequence_blocks
+from agents.model.behavior import ActorCritic, ReturnNormalizer
+from agents.model.config import FinetuneConfig
+from agents.model.variants import get_variant
+from agents.model.world_model import WorldModel
+from agents.run.replay import ReplayBuffer
 from drp_envs.atomic import TokenSpec
 from drp_models.config import get_preset
 from drp_models.model import DRPModel
@@ -175,7 +175,7 @@ def test_prefill_hands_over_to_the_actor_at_an_episode_start(small_pretrained):
     zero previous action there and the action the env took everywhere else.
 
     Here the prefill (10 env steps) ends in the middle of the second 7-step episode."""
-    from agents.finetuner import Finetuner
+    from agents.run.finetuner import Finetuner
 
     prefill, length = 10, 7
     ft = Finetuner.from_env("DRP/Reach-v0", pretrained=str(small_pretrained), preset="tiny",

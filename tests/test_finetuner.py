@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from agents.config import FinetuneConfig
-from agents.evaluation import random_policy, run_episodes
-from agents.finetuner import Finetuner
+from agents.model.config import FinetuneConfig
+from agents.run.evaluation import random_policy, run_episodes
+from agents.run.finetuner import Finetuner
 from drp_models.runtime.checkpoint import latest_checkpoint
 from drp_models.runtime.run_folder import read_metrics
 
@@ -120,7 +120,7 @@ def test_resume_after_a_real_kill(small_pretrained, tmp_path):
     overrides = {**TINY, "prefill": 1000, "checkpoint_every": 15, "eval_every": 10**6}
     script = (
         "import torch; torch.set_num_threads(1)\n"
-        "from agents.finetuner import Finetuner\n"
+        "from agents.run.finetuner import Finetuner\n"
         f"ft = Finetuner.from_env('DRP/Reach-v0', pretrained={str(small_pretrained)!r}, "
         f"logdir={str(logdir)!r}, seed=1, **{overrides!r})\n"
         "ft.train(10**6, progress=False)\n"

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from agents.intrinsic import IntrinsicBonus
+from agents.model.intrinsic import IntrinsicBonus
 
 
 def features(seed: int, batch: int = 4, steps: int = 10, dim: int = 32, shift: float = 0.0):

@@ -41,7 +41,7 @@ def test_ablation_table_rows_hold_the_runs_differences_to_drp_and_the_paper():
 
 
 def test_paper_cell_names_every_variant():
-    from agents.variants import VARIANTS
+    from agents.model.variants import VARIANTS
 
     assert set(PAPER) == set(VARIANTS)
     assert paper_cell("no-dyn") == "WalkerRun 613; HopperStand 708"

@@ -2,8 +2,12 @@
 
 import pytest
 
-from agents.finetuner import Finetuner
-from agents.memory import UpdateMemoryError, estimate_update_memory
+from agents.run.finetuner import Finetuner
+from agents.run.memory import UpdateMemoryError, estimate_update_memory
+
+
+def _estimate(ft):
+    return estimate_update_memory(ft.world_model, ft.behavior, ft.observation_space)
 
 
 def _ft(**overrides):
@@ -14,12 +18,12 @@ def _ft(**overrides):
 def test_estimate_grows_with_batch_and_sequence():
     small, large = _ft(batch_size=2, memory_check=False), _ft(batch_size=6, memory_check=False)
     try:
-        a, b = estimate_update_memory(small), estimate_update_memory(large)
+        a, b = _estimate(small), _estimate(large)
         assert a.params == b.params > 0
         assert b.activations == pytest.approx(3 * a.activations, rel=0.01)
         longer = _ft(batch_size=2, seq_len=16, memory_check=False)
         try:
-            c = estimate_update_memory(longer)
+            c = _estimate(longer)
             assert c.activations > 2 * a.activations  # 16 steps against 4
         finally:
             longer.close()

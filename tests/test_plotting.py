@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from agents.plotting import aggregate, find_runs, plot_runs, run_label, strip_seed
+from agents.apps.plotting import aggregate, find_runs, plot_runs, run_label, strip_seed
 from drp_models.runtime.run_folder import RunLogger
 
 
@@ -76,7 +76,7 @@ def test_out_without_suffix_gets_png_and_a_folder_is_refused(tmp_path):
 
 
 def test_cli_prints_the_path_it_wrote(tmp_path, capsys, monkeypatch):
-    from agents.cli import main
+    from agents.apps.cli import main
 
     write_run(tmp_path / "runs", "a-seed0", "drp", 0)
     monkeypatch.chdir(tmp_path)

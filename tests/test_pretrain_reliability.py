@@ -107,7 +107,7 @@ def test_resume_with_other_hyperparameters_lists_them(cache, tmp_path):
 def test_a_held_run_folder_is_refused(cache, tmp_path):
     with RunLock(tmp_path / "run"):
         proc = subprocess.run(
-            [sys.executable, "-m", "agents.cli", "pretrain", "--data", str(cache), "--logdir",
+            [sys.executable, "-m", "agents.apps.cli", "pretrain", "--data", str(cache), "--logdir",
              str(tmp_path / "run"), "--steps", "2", "--seq-len", "8", "--quiet", *TINY],
             cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True,
             text=True, timeout=120)
@@ -120,7 +120,7 @@ def test_sigterm_saves_the_step_and_a_second_run_is_refused(cache, tmp_path):
     args = ["--data", str(cache), "--logdir", str(run), "--seq-len", "8", "--batch-size", "2",
             "--schedule", "joint", "--log-every", "1", "--save-every", "100000", "--quiet",
             *TINY]
-    proc = subprocess.Popen([sys.executable, "-m", "agents.cli", "pretrain", *args, "--steps",
+    proc = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "pretrain", *args, "--steps",
                              "100000"], cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"},
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -187,7 +187,7 @@ def test_truncated_weights_are_one_line_naming_the_file(saved, keep):
 
 
 def test_cli_finetune_with_truncated_weights_is_one_line(saved, tmp_path, capsys):
-    from agents.cli import main
+    from agents.apps.cli import main
 
     _, folder = saved
     weights = folder / "model.safetensors"

@@ -16,10 +16,10 @@ import pytest
 import torch
 
 import drp_models.runtime.atomic_write as aw
-from agents.cli import main
-from agents.finetuner import Finetuner
-from agents.persistence import ResumeMismatchError
-from agents.replay import ReplayBuffer
+from agents.apps.cli import main
+from agents.run.finetuner import Finetuner
+from agents.run.persistence import ResumeMismatchError
+from agents.run.replay import ReplayBuffer
 from drp_models.runtime.atomic_write import CorruptFileError
 from drp_models.runtime.checkpoint import (
     CheckpointFallbackWarning,
@@ -199,7 +199,7 @@ def _drp(*args: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
     # A suite started in the background (``cmd &``) runs with SIGINT ignored, which children
     # inherit; the run under test gets the default disposition a terminal's Ctrl-C meets.
-    return subprocess.Popen([sys.executable, "-m", "agents.cli", *args], cwd=REPO, env=env,
+    return subprocess.Popen([sys.executable, "-m", "agents.apps.cli", *args], cwd=REPO, env=env,
                             text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
@@ -373,12 +373,12 @@ def test_unwritable_logdir_for_real(tmp_path, capsys):
 
 
 def test_a_library_write_error_is_one_line(capsys, monkeypatch):
-    import agents.plotting
+    import agents.apps.plotting
 
     def denied(*args, **kwargs):
         raise PermissionError(errno.EACCES, "Permission denied", "/ro/events.out")
 
-    monkeypatch.setattr(agents.plotting, "plot_runs", denied)
+    monkeypatch.setattr(agents.apps.plotting, "plot_runs", denied)
     assert main(["plot", "x", "--out", "y.png"]) == 2
     assert _one_line(capsys.readouterr().err) == (
         "drp plot: error: cannot write in /ro: permission denied")
@@ -401,9 +401,9 @@ def test_replay_docstring_states_the_bytes_of_a_step():
 
     import gymnasium as gym
 
-    import agents.replay
+    import agents.run.replay
 
-    stated = re.search(r"4-dim actions: ([\d,]+) bytes a step", agents.replay.__doc__).group(1)
+    stated = re.search(r"4-dim actions: ([\d,]+) bytes a step", agents.run.replay.__doc__).group(1)
     env = gym.make(ENV)
     replay = ReplayBuffer(10, env.observation_space, env.action_space.shape[0], seq_len=4)
     env.close()

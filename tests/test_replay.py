@@ -5,7 +5,7 @@ import pytest
 import torch
 from gymnasium import spaces
 
-from agents.replay import ReplayBuffer, dequantize_flow, quantize_flow
+from agents.run.replay import ReplayBuffer, dequantize_flow, quantize_flow
 
 
 def obs_space(k: int = 16, p: int = 16, s: int = 64) -> spaces.Dict:

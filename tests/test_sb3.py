@@ -7,7 +7,7 @@ import torch
 from stable_baselines3 import SAC
 
 import drp_envs  # noqa: F401  (registers the DRP/* ids)
-from agents.sb3 import DRPFeaturesExtractor
+from agents.apps.sb3 import DRPFeaturesExtractor
 from drp_models.config import get_preset
 
 

@@ -230,7 +230,7 @@ def reference_corpus(tmp_path_factory):
 def test_a_killed_run_resumes_to_the_same_corpus(reference_corpus, tmp_path):
     argv = ["videos", "--out", str(tmp_path), "--per-source", "4", "--frames", "8",
             "--image-size", "32", "--seed", "1", "--sources", ",".join(s.name for s in TINY)]
-    code = "import sys; from agents.cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from agents.apps.cli import main; sys.exit(main(sys.argv[1:]))"
     run = subprocess.Popen([sys.executable, "-c", code, *argv], cwd=REPO,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from agents.adapter import Adapter, MLPProjection
-from agents.config import FinetuneConfig
-from agents.finetuner import Finetuner
-from agents.variants import VARIANTS, check_pretrained_config, get_variant
-from agents.world_model import WorldModel
+from agents.model.adapter import Adapter, MLPProjection
+from agents.model.config import FinetuneConfig
+from agents.model.variants import VARIANTS, check_pretrained_config, get_variant
+from agents.model.world_model import WorldModel
+from agents.run.finetuner import Finetuner
 from drp_models.config import apply_ablation, get_preset
 from drp_models.context import ContextDecoder
 from drp_models.model import DRPModel

@@ -161,7 +161,7 @@ def test_raw_videos_are_extracted_into_the_output_folder_not_the_data(tmp_path):
 
 
 def _bad_input(argv, capsys) -> str:
-    from agents.cli import main
+    from agents.apps.cli import main
 
     assert main(["visualize", *argv]) == 2
     lines = capsys.readouterr().err.strip().splitlines()

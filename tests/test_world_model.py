@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from agents.adapter import Adapter, MLPProjection
-from agents.config import FinetuneConfig
-from agents.variants import get_variant
-from agents.world_model import WorldModel
+from agents.model.adapter import Adapter, MLPProjection
+from agents.model.config import FinetuneConfig
+from agents.model.variants import get_variant
+from agents.model.world_model import WorldModel
 from drp_models.config import ImageConfig, get_preset
 from drp_models.context import ContextDecoder, ContextEncoder
 from drp_models.model import DRPModel

@@ -65,7 +65,7 @@ def test_video_io_write_video(tmp_path, monkeypatch, fault):
 
 @pytest.mark.parametrize("fault", FAULTS)
 def test_evaluation_write_video(tmp_path, monkeypatch, fault):
-    from agents.evaluation import write_video
+    from agents.run.evaluation import write_video
 
     target = write_video(list(_frames(0)), tmp_path / "eval.mp4")
     before = target.read_bytes()
@@ -93,7 +93,7 @@ def test_sim_corpus_videos(tmp_path, monkeypatch, fault):
 
 
 def test_sim_corpus_json_through_the_command(tmp_path, monkeypatch, capsys):
-    from agents.cli import main
+    from agents.apps.cli import main
 
     _inject(monkeypatch, errno.ENOSPC, only="labels")
     argv = ["videos", "--out", str(tmp_path), "--per-source", "1", "--frames", "4",
@@ -146,7 +146,7 @@ def test_pretrain_plot_losses(tmp_path, monkeypatch, fault):
 
 @pytest.mark.parametrize("fault", FAULTS)
 def test_demo_learning_curve(tmp_path, monkeypatch, fault):
-    from agents.demo import write_learning_curve
+    from agents.apps.demo import write_learning_curve
 
     run = _run_folder(tmp_path)
     target = write_learning_curve(run, 0.5, (30, 4.0), tmp_path / "curve.png")
@@ -159,7 +159,7 @@ def test_demo_learning_curve(tmp_path, monkeypatch, fault):
 
 
 def test_demo_result_on_a_full_disk_releases_the_run(small_pretrained, tmp_path, monkeypatch):
-    from agents.demo import run_demo
+    from agents.apps.demo import run_demo
 
     _inject(monkeypatch, errno.ENOSPC, only="result")
     with pytest.raises(FileWriteError) as info:

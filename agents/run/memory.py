@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
+import gymnasium as gym
 import numpy as np
 import torch
 
-if TYPE_CHECKING:
-    from agents.finetuner import Finetuner
+from agents.model.behavior import ActorCritic
+from agents.model.world_model import WorldModel
 
 # Temporaries (the backward pass's own buffers, allocator slack) on top of what is saved.
 _OVERHEAD = 1.3
@@ -39,11 +39,12 @@ class MemoryEstimate:
         return int(self.params + _OVERHEAD * self.activations)
 
 
-def _zero_batch(ft: Finetuner, steps: int) -> dict[str, np.ndarray]:
+def _zero_batch(observation_space: gym.spaces.Dict, action_dim: int, steps: int
+                ) -> dict[str, np.ndarray]:
     batch = {}
-    for key, space in ft.observation_space.spaces.items():
+    for key, space in observation_space.spaces.items():
         batch[key] = np.zeros((1, steps, *space.shape), space.dtype)
-    batch["action"] = np.zeros((1, steps, ft.action_dim), np.float32)
+    batch["action"] = np.zeros((1, steps, action_dim), np.float32)
     batch["reward"] = np.zeros((1, steps), np.float32)
     first = np.zeros((1, steps), bool)
     first[:, 0] = True
@@ -52,10 +53,12 @@ def _zero_batch(ft: Finetuner, steps: int) -> dict[str, np.ndarray]:
     return batch
 
 
-def estimate_update_memory(ft: Finetuner) -> MemoryEstimate:
-    """Measure the activations of one sequence and scale them to the configured batch."""
-    cfg = ft.config
-    modules = (ft.world_model, ft.behavior)
+def estimate_update_memory(world_model: WorldModel, behavior: ActorCritic,
+                           observation_space: gym.spaces.Dict) -> MemoryEstimate:
+    """Measure the activations of one sequence of ``observation_space`` observations through
+    ``world_model`` and ``behavior`` and scale them to their config's batch."""
+    cfg = world_model.config
+    modules = (world_model, behavior)
     n_params = sum(p.numel() * p.element_size() for m in modules for p in m.parameters())
     seen: set[tuple[int, int]] = set()
     saved = 0
@@ -69,19 +72,20 @@ def estimate_update_memory(ft: Finetuner) -> MemoryEstimate:
             saved += storage.nbytes()
         return t
 
-    context, length = min(ft.replay.context, _PROBE_STEPS), min(cfg.seq_len, _PROBE_STEPS)
-    batch = _zero_batch(ft, context + length)
-    intrinsic = ft.world_model.intrinsic
-    ft.world_model.intrinsic = None  # the probe must not touch the bonus's queue
-    generator = ft.world_model.generator.get_state()
+    full_context = world_model.context
+    context, length = min(full_context, _PROBE_STEPS), min(cfg.seq_len, _PROBE_STEPS)
+    batch = _zero_batch(observation_space, world_model.action_dim, context + length)
+    intrinsic = world_model.intrinsic
+    world_model.intrinsic = None  # the probe must not touch the bonus's queue
+    generator = world_model.generator.get_state()
     try:
         with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-            _, _, post = ft.world_model.losses(batch, context)
-            ft.behavior.losses(ft.world_model, post.detach().reshape_lead(-1))
+            _, _, post = world_model.losses(batch, context)
+            behavior.losses(world_model, post.detach().reshape_lead(-1))
     finally:
-        ft.world_model.intrinsic = intrinsic
-        ft.world_model.generator.set_state(generator)
-    scale = cfg.batch_size * (ft.replay.context + cfg.seq_len) / (context + length)
+        world_model.intrinsic = intrinsic
+        world_model.generator.set_state(generator)
+    scale = cfg.batch_size * (full_context + cfg.seq_len) / (context + length)
     return MemoryEstimate(params=4 * n_params, activations=int(saved * scale))
 
 
@@ -108,18 +112,20 @@ class UpdateMemoryError(ValueError):
     """A fine-tuning update would not fit in the device's free memory."""
 
 
-def check_update_memory(ft: Finetuner) -> MemoryEstimate:
-    """Raise `UpdateMemoryError` with the estimate and what to change when an update cannot
-    fit in the free memory of the run's device."""
-    estimate = estimate_update_memory(ft)
-    free = available_memory(ft.device)
+def check_update_memory(world_model: WorldModel, behavior: ActorCritic,
+                        observation_space: gym.spaces.Dict) -> MemoryEstimate:
+    """Raise `UpdateMemoryError` with the estimate (`estimate_update_memory`) and what to change
+    when an update cannot fit in the free memory of the world model's device."""
+    estimate = estimate_update_memory(world_model, behavior, observation_space)
+    device = world_model.device
+    free = available_memory(device)
     if free is not None and estimate.total > free:
-        cfg = ft.config
+        cfg = world_model.config
         per_seq = _OVERHEAD * estimate.activations / cfg.batch_size
         fits = max(0, int((free - estimate.params) / per_seq))
         raise UpdateMemoryError(
             f"a fine-tuning update needs about {estimate.total / 2**30:.1f} GiB on "
-            f"{ft.device.type} (batch {cfg.batch_size} x {cfg.seq_len}: "
+            f"{device.type} (batch {cfg.batch_size} x {cfg.seq_len}: "
             f"{estimate.activations / 2**30:.1f} GiB of activations, "
             f"{estimate.params / 2**30:.2f} GiB of parameters and optimizer state) but "
             f"{free / 2**30:.1f} GiB are free: set batch_size={fits} or less (--set "

@@ -8,7 +8,7 @@ the fine-tuning ones::
     drp videos    ...  (drp_models.data.sim_videos) a corpus rendered from the simulators
     drp pretrain  ...  (drp_models.pretrain_cli)   Algorithm 1
     drp visualize ...  (drp_models.visualize)      Figures 14-16 of a pre-trained model
-    drp demo      ...  (agents.demo)               a short fine-tuning run from shipped weights
+    drp demo      ...  (agents.apps.demo)               a short fine-tuning run from shipped weights
     drp finetune --env DRP/Reach-v0 --pretrained PATH --variant drp --steps N --seed S \
                  --logdir DIR [--preset small|paper] [--num-envs N] [--set [section.]field=value]
     drp eval     --checkpoint PATH [--env ID] --episodes 10 [--video out.mp4]
@@ -28,7 +28,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from agents import demo
+from agents.apps import demo
 from drp_envs import cli as env_commands
 from drp_envs.output_paths import file_problem, folder_problem
 from drp_models import pretrain_cli, visualize
@@ -96,7 +96,7 @@ def _print_result(result: dict, label: str) -> None:
 
 # ------------------------------------------------------------------------------------ finetune
 def _finetune(args: argparse.Namespace) -> int:
-    from agents.variants import get_variant
+    from agents.model.variants import get_variant
 
     try:
         variant = get_variant(args.variant or "drp")
@@ -115,9 +115,9 @@ def _finetune(args: argparse.Namespace) -> int:
         logdir = Path(args.logdir) if args.logdir else default_logdir(variant.name, args.env,
                                                                        seed)
         _check_folder("--logdir", logdir)
-        from agents.finetuner import Finetuner
-        from agents.run_setup import read_weights
-        from agents.variants import weights_to_load
+        from agents.model.variants import weights_to_load
+        from agents.run.finetuner import Finetuner
+        from agents.run.setup import read_weights
         from drp_models.runtime.checkpoint import list_checkpoints
 
         # a new run starts from --pretrained, else the weights shipped for its variant; a
@@ -139,7 +139,7 @@ def _finetune(args: argparse.Namespace) -> int:
         )
     except (ValueError, FileNotFoundError) as err:  # bad input, found before any training
         return _fail("finetune", str(err))
-    from agents.run_checks import no_update_reason
+    from agents.run.checks import no_update_reason
 
     try:
         if finetuner.env_steps:
@@ -153,7 +153,7 @@ def _finetune(args: argparse.Namespace) -> int:
         except KeyboardInterrupt as err:
             return report_interrupt("finetune", err, f" (env step {finetuner.env_steps}, "
                                     f"run folder {logdir})")
-        reason = no_update_reason(finetuner)
+        reason = no_update_reason(finetuner.config, finetuner.env_steps, finetuner.updates)
         if reason is not None:
             print(f"drp finetune: note: {reason}", file=sys.stderr)
         result = finetuner.evaluate(episodes=args.eval_episodes)
@@ -206,7 +206,7 @@ def _env_for(env_id: str, finetuner: object) -> object:
     checkpoint's."""
     import gymnasium as gym
 
-    from agents.driver import make_env
+    from agents.run.driver import make_env
 
     env = make_env(env_id, finetuner.env_kwargs, finetuner.config.eval_episode_steps)
     actions, space = env.action_space, env.observation_space
@@ -238,7 +238,7 @@ def _eval(args: argparse.Namespace) -> int:
         _check_device(args.device)
         if not args.random and not Path(args.checkpoint).exists():
             raise UsageError(f"no checkpoint at {args.checkpoint}")
-        from agents.evaluation import check_video_path, random_policy, run_episodes
+        from agents.run.evaluation import check_video_path, random_policy, run_episodes
 
         if args.video is not None:  # before the episodes, not after the last one
             check_video_path(args.video, "--video")
@@ -252,7 +252,7 @@ def _eval(args: argparse.Namespace) -> int:
             env_id, label = args.env, f"{args.env} random policy"
         else:
             path = Path(args.checkpoint)
-            from agents.finetuner import Finetuner
+            from agents.run.finetuner import Finetuner
 
             # The agent alone: no replay is read, nothing in the run folder is changed.
             finetuner = Finetuner.load(path, device=args.device, with_replay=False)
@@ -293,7 +293,7 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
 
 # ---------------------------------------------------------------------------------------- plot
 def _plot(args: argparse.Namespace) -> int:
-    from agents.plotting import plot_runs
+    from agents.apps.plotting import plot_runs
 
     try:
         problem = file_problem(args.out, "curves.png")

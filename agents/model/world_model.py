@@ -23,7 +23,7 @@ Choices (documented deviations / details the paper leaves open):
   measurement that chose the default.
 - The reward head is a unit-variance Gaussian: -ln p(r | s) = 0.5 (r - r_hat)^2 + const (IPV /
   DreamerV2). Its target is r_t + lambda * bonus_t, the APV/IPV intrinsic bonus computed on the
-  pre-trained posterior features (agents/intrinsic.py); variants without a pre-trained model
+  pre-trained posterior features (agents/model/intrinsic.py); variants without a pre-trained model
   (``scratch``) have no bonus.
 - Each part has its own Adam (eps 1e-5) and its own gradient-norm clip (100); one backward pass of
   L_MAE^ft + L_dyn^ft + L_action, then every optimizer steps (their parameters are disjoint).
@@ -40,10 +40,15 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from agents.adapter import Adapter, MLPProjection
-from agents.aggregation import BlockWindows, episode_blocks, sequence_blocks, steps_since_first
-from agents.config import FinetuneConfig
-from agents.variants import Variant
+from agents.model.adapter import Adapter, MLPProjection
+from agents.model.aggregation import (
+    BlockWindows,
+    episode_blocks,
+    sequence_blocks,
+    steps_since_first,
+)
+from agents.model.config import FinetuneConfig
+from agents.model.variants import Variant
 from drp_envs.atomic import ATOMIC_KEYS
 from drp_models.config import ImageConfig
 from drp_models.context import ContextDecoder, ContextEncoder
@@ -59,7 +64,7 @@ class FilterState:
     """Recurrent state of the collection filter (Algorithm 2 line 7), per environment.
 
     z: pre-trained latent state (None for ``scratch``); s: ASDM state; windows: per env, the
-    atomic tokens of the current block of the episode (agents/aggregation.py), which the DAE
+    atomic tokens of the current block of the episode (agents/model/aggregation.py), which the DAE
     reads to give a^agg.
     """
 
@@ -96,7 +101,7 @@ class WorldModel(nn.Module):
 
     Args:
         config: the fine-tuning config.
-        variant: which stack to build (agents/variants.py).
+        variant: which stack to build (agents/model/variants.py).
         action_dim: size of the real action.
         pretrained: the ``DRPModel`` bundle (None for variants without pre-training).
         image_cfg: image config for the decoder / context encoder (the pre-trained one's by
@@ -180,7 +185,7 @@ class WorldModel(nn.Module):
 
         self.intrinsic = None
         if self.pretrained is not None and config.intrinsic_weight > 0:
-            from agents.intrinsic import IntrinsicBonus
+            from agents.model.intrinsic import IntrinsicBonus
 
             self.intrinsic = IntrinsicBonus(
                 self.pretrained.dynamics.rssm.feature_dim, proj_dim=config.intrinsic_proj_dim,
@@ -231,15 +236,15 @@ class WorldModel(nn.Module):
     @property
     def context(self) -> int:
         """Steps before each training sequence that a^agg of its first steps reads
-        (agents/aggregation.py): ``agg_window - 1`` with a DAE, else 0."""
+        (agents/model/aggregation.py): ``agg_window - 1`` with a DAE, else 0."""
         return self.config.agg_window - 1 if self.variant.uses_dae else 0
 
     def aggregate(self, batch: dict[str, Tensor], context: int = 0) -> Tensor | None:
         """a^agg [B, T, d] from the pre-trained DAE (None for variants without it).
 
         ``batch`` holds ``context`` steps before the T steps whose a^agg is returned; each step
-        reads its episode's block (agents/aggregation.py). Without ``episode_step`` in the batch
-        its first row counts as an episode start."""
+        reads its episode's block (agents/model/aggregation.py). Without ``episode_step`` in the
+        batch its first row counts as an episode start."""
         if self.pretrained is None or not self.variant.uses_dae:
             return None
         is_first = batch["is_first"]
@@ -415,7 +420,7 @@ class WorldModel(nn.Module):
     def online_aggregate(self, windows: BlockWindows, obs: dict[str, Tensor], is_first: Tensor
                          ) -> Tensor:
         """a^agg [N, d] of the newest step of N envs on the acting side: each env's tokens join
-        its block window (agents/aggregation.py) and the DAE reads the window."""
+        its block window (agents/model/aggregation.py) and the DAE reads the window."""
         rows = []
         for i in range(obs["atomic_mask"].shape[0]):
             clip = windows.push(i, {k: obs[k][i] for k in ATOMIC_KEYS}, bool(is_first[i]))

@@ -130,7 +130,7 @@ class FinetuneConfig:
     # measurement behind the default.
     decoder_init: Annotated[str, OneOf(DECODER_INITS)] = "fresh"
 
-    # --- return normalisation (DreamerV3; agents/behavior.py) -----------------------------
+    # --- return normalisation (DreamerV3; agents/model/behavior.py) -----------------------------
     return_norm: bool = True  # divide the actor's returns by max(1, EMA 5-95 percentile range)
     return_norm_decay: UnitFloat = 0.99
     return_norm_low: UnitFloat = 0.05
@@ -141,7 +141,7 @@ class FinetuneConfig:
     actor_init_std: PositiveFloat = 1.0
     actor_min_std: NonNegativeFloat = 0.1
 
-    # --- intrinsic bonus (APV/IPV, agents/intrinsic.py) -------------------------------------
+    # --- intrinsic bonus (APV/IPV, agents/model/intrinsic.py) -------------------------------------
     intrinsic_proj_dim: PositiveInt = 128
     intrinsic_k: PositiveInt = 16
     intrinsic_queue: PositiveInt = 4096
@@ -168,7 +168,7 @@ class FinetuneConfig:
     # The networks' ELUs computed in place: one activation kept for backward instead of two,
     # the same function (drp_models.runtime.inplace; docs/speed.md).
     inplace_activations: bool = True
-    memory_check: bool = True  # refuse a run whose update cannot fit (agents/memory.py)
+    memory_check: bool = True  # refuse a run whose update cannot fit (agents/run/memory.py)
 
     # --- update cost (docs/costs.md) ------------------------------------------------------------
     # Fraction of each sequence's frames whose image term (Eq. 8 and 9) is decoded; the rest

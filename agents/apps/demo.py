@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from agents.evaluation import random_policy, run_episodes
-from agents.finetuner import Finetuner
-from agents.persistence import ResumeMismatchError
-from agents.plotting import run_curve
+from agents.apps.plotting import run_curve
+from agents.run.evaluation import random_policy, run_episodes
+from agents.run.finetuner import Finetuner
+from agents.run.persistence import ResumeMismatchError
 from drp_models.runtime.atomic_write import atomic_write, write_text
 
 DEMO_ENV = "DRP/Reach-v0"

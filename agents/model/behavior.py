@@ -33,7 +33,7 @@ from torch import Tensor, nn
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 from torch.nn import functional as F
 
-from agents.config import FinetuneConfig
+from agents.model.config import FinetuneConfig
 from drp_models.latent_dynamics import sample_rows
 from drp_models.networks import MLP
 from drp_models.optim import adam
@@ -93,8 +93,8 @@ class ReturnNormalizer(nn.Module):
         return torch.clamp(self.high - self.low, min=self.limit)
 
 
-class Actor(nn.Module):
-    """pi_psi(a | s): tanh-squashed diagonal Normal over [-1, 1]^A."""
+class ActorNetwork(nn.Module):
+    """The actor network pi_psi(a | s): a tanh-squashed diagonal Normal over [-1, 1]^A."""
 
     def __init__(self, feature_dim: int, action_dim: int, units: int, layers: int,
                  init_std: float = 1.0, min_std: float = 0.1) -> None:
@@ -129,8 +129,9 @@ class ActorCritic(nn.Module):
     def __init__(self, feature_dim: int, action_dim: int, config: FinetuneConfig) -> None:
         super().__init__()
         self.config = config
-        self.actor = Actor(feature_dim, action_dim, config.actor_units, config.actor_layers,
-                           config.actor_init_std, config.actor_min_std)
+        self.actor = ActorNetwork(feature_dim, action_dim, config.actor_units,
+                                  config.actor_layers, config.actor_init_std,
+                                  config.actor_min_std)
         self.critic = MLP(feature_dim, 1, config.critic_units, config.critic_layers)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.return_norm = ReturnNormalizer(config.return_norm_decay, config.return_norm_low,

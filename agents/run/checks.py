@@ -4,17 +4,14 @@ without an update."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from agents.config import FinetuneConfig
-from agents.variants import Variant, check_observation_space, check_pretrained_config
+from agents.model.config import FinetuneConfig
+from agents.model.variants import Variant, check_observation_space, check_pretrained_config
 from drp_envs.atomic import TokenSpec
-
-if TYPE_CHECKING:
-    from agents.finetuner import Finetuner
 
 
 def check_run_arguments(seed: Any, num_envs: Any) -> None:
@@ -87,12 +84,13 @@ def check_env(env: gym.Env, env_id: str, config: FinetuneConfig, variant: Varian
         )
 
 
-def no_update_reason(ft: Finetuner) -> str | None:
-    """Why a run has made no update yet (None once it has): updates start after the prefill,
-    once one environment holds a whole training sequence in the replay."""
-    if ft.updates:
+def no_update_reason(config: FinetuneConfig, env_steps: int, updates: int) -> str | None:
+    """Why a run of ``config`` has made no update in ``env_steps`` (None once ``updates`` > 0):
+    updates start after the prefill, once one environment holds a whole training sequence in
+    the replay."""
+    if updates:
         return None
-    cfg = ft.config
-    return (f"no update was made in {ft.env_steps} env steps: updates start after "
+    cfg = config
+    return (f"no update was made in {env_steps} env steps: updates start after "
             f"prefill={cfg.prefill} env steps, once an environment holds seq_len={cfg.seq_len} "
             "steps in the replay; train for more steps (or lower prefill / seq_len)")

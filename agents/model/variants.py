@@ -5,7 +5,7 @@ any) and which of its config switches it must have, which parts keep their pre-t
 which projection bridges it to the ASDM, which losses train what, and what the environment must
 emit (the atomic-action tokens of the pre-trained model's :class:`drp_envs.atomic.TokenSpec`:
 ``global-flow`` thus gets an environment in global mode). :func:`check_pretrained_config` and
-:func:`check_observation_space` run when a :class:`~agents.finetuner.Finetuner` is built and
+:func:`check_observation_space` run when a :class:`~agents.run.finetuner.Finetuner` is built and
 raise ``ValueError`` naming what does not match. docs/variants.md says what each one removes
 and why.
 

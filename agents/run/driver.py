@@ -15,29 +15,20 @@ A :class:`Driver` owns the vector environment of a run and everything about step
   which step on it acts with the actor, so that the filter never starts in the middle of an
   episode.
 
-The actor is any object with ``initial_state(num_envs)`` and ``act(state, obs, sample)``
-(:class:`agents.finetuner.Finetuner`).
+The actor is any :class:`agents.run.policy.BatchActor` (the run's
+:class:`agents.run.finetuner.Finetuner`).
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-from agents.policy import ActorState
-from agents.replay import ReplayBuffer
-
-
-class Actor(Protocol):
-    """What the driver asks of the agent: the actor's state and its action on a batch."""
-
-    def initial_state(self, num_envs: int) -> ActorState: ...
-
-    def act(self, state: ActorState, obs: dict[str, np.ndarray], sample: bool = False
-            ) -> np.ndarray: ...
+from agents.run.policy import BatchActor
+from agents.run.replay import ReplayBuffer
 
 
 def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None,
@@ -65,13 +56,13 @@ class Driver:
         env_kwargs: ``gym.make`` keyword arguments (the atomic-action settings of the model).
         episode_steps: episode length of the training envs (None: the env's own).
         replay: where every step goes.
-        actor: acts once the prefill is over (see :class:`Actor`).
+        actor: acts once the prefill is over.
         rng: draws the random actions (the run's generator, saved with its checkpoints).
         seed: the seed of the first reset.
     """
 
     def __init__(self, env_id: str, num_envs: int, env_kwargs: dict[str, Any],
-                 episode_steps: int | None, replay: ReplayBuffer, actor: Actor,
+                 episode_steps: int | None, replay: ReplayBuffer, actor: BatchActor,
                  rng: np.random.Generator, seed: int) -> None:
         kwargs = dict(env_kwargs)
         if episode_steps is not None:

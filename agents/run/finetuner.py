@@ -12,10 +12,12 @@
             Action-Specific Dynamics Model, L_action (Eq. 9)                      (lines 16-18)
             imagine, lambda-returns, critic, actor (Eq. 10-12)                    (lines 19-23)
 
-Lines 7-9 are the driver's (:mod:`agents.driver`: vector env, autoreset, episode statistics, the
-prefill hand-off); :meth:`Finetuner.act` is lines 7-8 for a batch of envs. Building a run and
-the checks it passes: :mod:`agents.run_setup` and :mod:`agents.run_checks`; checkpoints:
-:mod:`agents.persistence`.
+Lines 7-9 are the driver's (:mod:`agents.run.driver`: vector env, autoreset, episode statistics, the
+prefill hand-off); :meth:`Finetuner.act` is lines 7-8 for a batch of envs. The loop owns the
+run's state (counters, generators, replay, lock, logger): the modules around it receive what
+they need and return what they make. The parts of a new run and the checks it passes:
+:mod:`agents.run.setup` and :mod:`agents.run.checks`; checkpoint files:
+:mod:`agents.run.persistence`.
 
 Run folder (``logdir``): config.json, metrics.jsonl + TensorBoard
 (drp_models.runtime.run_folder.RunLogger), ``videos/eval-<step>.mp4``,
@@ -41,20 +43,29 @@ import torch
 from tqdm.auto import tqdm
 
 import drp_envs  # noqa: F401  (registers the DRP/* ids)
-from agents.behavior import ActorCritic
-from agents.config import FinetuneConfig
-from agents.driver import Driver, make_env
-from agents.evaluation import run_episodes
-from agents.memory import check_update_memory
-from agents.persistence import load_run, save_run
-from agents.policy import ActorPolicy, ActorState
-from agents.replay import ReplayBuffer
-from agents.run_checks import check_env, check_run_arguments, token_spec_for
-from agents.run_setup import start_run
-from agents.variants import Variant
-from agents.world_model import WorldModel
+from agents.model.behavior import ActorCritic
+from agents.model.config import FinetuneConfig
+from agents.model.variants import Variant, get_variant
+from agents.model.world_model import WorldModel
+from agents.run.checks import check_env, check_run_arguments, token_spec_for
+from agents.run.driver import Driver, make_env
+from agents.run.evaluation import run_episodes
+from agents.run.memory import check_update_memory
+from agents.run.persistence import (
+    model_config_entry,
+    read_run,
+    resume_changes,
+    run_folder_of,
+    save_run,
+    stored_run_arguments,
+)
+from agents.run.policy import ActorPolicy, ActorState
+from agents.run.replay import ReplayBuffer
+from agents.run.setup import new_run_model
+from drp_models.pretrained import PretrainedInfo
 from drp_models.runtime.allocator import keep_freed_memory
-from drp_models.runtime.device import default_device
+from drp_models.runtime.checkpoint import capture_rng_state, latest_checkpoint, restore_rng_state
+from drp_models.runtime.device import default_device, parse_device
 from drp_models.runtime.inplace import inplace_activations
 from drp_models.runtime.run_lock import RunLock, RunLockedError
 from drp_models.runtime.stop_signals import stop_on_signals, stop_requested
@@ -65,7 +76,7 @@ class Finetuner:
 
     Build it with :meth:`from_env` (or :meth:`load`), then call :meth:`train` and
     :meth:`evaluate`. Building checks the environment and the model against the variant
-    (:func:`agents.run_checks.check_env`) and raises ``ValueError`` before any training.
+    (:func:`agents.run.checks.check_env`) and raises ``ValueError`` before any training.
     """
 
     def __init__(
@@ -133,17 +144,81 @@ class Finetuner:
         self._last_eval: dict[str, Any] | None = None
         self._without_replay = False  # loaded with with_replay=False: never save or train
         self._run_lock: RunLock | None = None  # from_env / load take it; else the first write
+        self.resume_changes: list[dict[str, Any]] = []  # settings changed on resume
         if config.memory_check:  # measured on one sequence, before any env step
-            self.memory_estimate = check_update_memory(self)
+            self.memory_estimate = check_update_memory(self.world_model, self.behavior, space)
 
-    # a new run for an env and a variant, or the run a logdir holds, resumed: see start_run
-    from_env = classmethod(start_run)
+    @classmethod
+    def from_env(
+        cls,
+        env_id: str,
+        pretrained: str | Path | PretrainedInfo | None = None,
+        variant: str | None = None,
+        preset: str | None = None,
+        seed: int | None = None,
+        logdir: str | Path | None = None,
+        num_envs: int | None = None,
+        device: torch.device | str | None = None,
+        take_over: bool = False,
+        **overrides: Any,
+    ) -> Finetuner:
+        """A run for ``env_id``; resumed if ``logdir`` holds a checkpoint.
+
+        Every check (unknown variant or device, env without the observations the variant reads,
+        a pre-trained folder that is not a DRP checkpoint or does not match the variant, episode
+        lengths beyond the task's) raises ``ValueError`` here, before any training.
+        ``overrides`` are FinetuneConfig fields (strings are converted). ``variant``,
+        ``preset``, ``seed`` and ``num_envs`` default to "drp", "small", 0 and 1 for a new run;
+        ``pretrained`` defaults to the weights shipped for the variant.
+
+        A resumed run keeps its stored settings: the arguments given (those left as None are
+        not compared) must agree with them, else `agents.run.persistence.ResumeMismatchError`
+        lists the differences; logging/evaluation/checkpoint intervals are applied and recorded.
+        ``logdir`` is held by the returned run until :meth:`close` (or until the run is
+        garbage-collected): another process, or another live run of this process, on the same
+        folder is refused with `drp_models.runtime.run_lock.RunLockedError`; ``take_over=True``
+        takes the folder from a live run of this process instead (that run can no longer write
+        there). A folder that this call made and left empty is removed when it fails.
+        """
+        v = get_variant("drp" if variant is None else variant)
+        check_run_arguments(seed, num_envs)
+        config = FinetuneConfig.for_env(env_id, preset or "small", **overrides)
+        device = parse_device(device)
+        lock = (RunLock(logdir, owner=f"a fine-tuning run of {env_id}", take_over=take_over)
+                if logdir is not None else None)
+        try:
+            if logdir is not None and latest_checkpoint(logdir) is not None:
+                lock.release()  # load takes the folder itself, for the run it returns
+                ft = cls.load(logdir, device=device)
+                try:
+                    if ft.env_id != env_id or variant is not None and ft.variant.name != v.name:
+                        raise ValueError(
+                            f"{logdir} holds a run of {ft.env_id!r} / variant "
+                            f"{ft.variant.name!r}, not {env_id!r} / {v.name!r}: use another "
+                            "logdir"
+                        )
+                    ft._apply_resume_changes(resume_changes(ft, pretrained, preset, seed,
+                                                            num_envs, overrides))
+                except BaseException:
+                    ft.close()
+                    raise
+                return ft
+            model, source = new_run_model(v, config, env_id, pretrained, preset, seed, device)
+            ft = cls(env_id, config, v, model, seed=0 if seed is None else seed, logdir=logdir,
+                     num_envs=1 if num_envs is None else num_envs, device=device,
+                     pretrained_source=source)
+        except BaseException:
+            if lock is not None:
+                lock.release()
+            raise
+        ft._run_lock = lock
+        return ft
 
     @classmethod
     def load(cls, path: str | Path, device: torch.device | str | None = None,
              with_replay: bool = True) -> Finetuner:
         """Rebuild a run from a checkpoint file or from a logdir (its newest good checkpoint:
-        a damaged one is set aside with a warning, see `agents.persistence.read_run`).
+        a damaged one is set aside with a warning, see `agents.run.persistence.read_run`).
 
         With its replay (to train on) the run folder is locked for this process until
         :meth:`close`. ``with_replay=False`` skips reading the replay file (enough to evaluate
@@ -151,10 +226,73 @@ class Finetuner:
         takes no lock and changes nothing in the folder. A folder that a live run of this
         process holds is refused (`drp_models.runtime.run_lock.RunLockedError`): close that
         run first, or resume through ``from_env(..., take_over=True)``."""
-        ft = load_run(cls, path, device, with_replay)
-        if ft._run_lock is not None:
-            ft._run_lock.owner = f"a fine-tuning run of {ft.env_id}"
+        device = parse_device(device)
+        folder = run_folder_of(path)
+        lock = RunLock(folder) if with_replay and folder is not None else None
+        try:
+            state, _, logdir, replay = read_run(path, with_replay=with_replay,
+                                                set_aside_bad=lock is not None)
+            ft = cls(**stored_run_arguments(state), logdir=logdir, device=device)
+            ft._restore(state, replay)
+        except BaseException:
+            if lock is not None:
+                lock.release()
+            raise
+        if lock is not None:
+            lock.owner = f"a fine-tuning run of {ft.env_id}"
+        ft._run_lock = lock
         return ft
+
+    def _restore(self, state: dict[str, Any], replay: ReplayBuffer | None) -> None:
+        """Load a checkpoint's weights, optimizers, counters and RNG states into this run.
+
+        ``replay`` None leaves the replay empty and marks the run as evaluation-only."""
+        self.world_model.load_state_dict_all(state["world_model"])
+        self.behavior.load_state_dict_all(state["behavior"])
+        if replay is not None:
+            self.replay = replay
+        else:
+            self._without_replay = True
+        self.env_steps = int(state["env_steps"])
+        self.updates = int(state["updates"])
+        self.episodes = int(state["episodes"])
+        self.warmed_up = bool(state["warmed_up"])
+        self._credit = int(state["credit"])
+        self._action_rng.bit_generator.state = state["action_rng"]
+        self.resume_changes = list(state.get("resume_changes", []))
+        restore_rng_state(state["rng"])
+
+    def checkpoint_state(self) -> dict[str, Any]:
+        """Everything a checkpoint holds besides the replay: the run's arguments, models,
+        optimizers, counters and RNG states."""
+        return {
+            "env_id": self.env_id,
+            "variant": self.variant.name,
+            "config": self.config.to_dict(),
+            "model_config": model_config_entry(self.world_model.pretrained),
+            "pretrained_source": self.pretrained_source,
+            "seed": self.seed,
+            "num_envs": self.num_envs,
+            "world_model": self.world_model.state_dict_all(),
+            "behavior": self.behavior.state_dict_all(),
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "episodes": self.episodes,
+            "warmed_up": self.warmed_up,
+            "credit": self._credit,
+            "action_rng": self._action_rng.bit_generator.state,
+            "rng": capture_rng_state(),
+            "resume_changes": list(self.resume_changes),
+        }
+
+    def _apply_resume_changes(self, changes: dict[str, tuple[Any, Any]]) -> None:
+        """Set the fields `agents.run.persistence.resume_changes` allowed on the config and
+        record each one (env step, field, old and new value) in ``resume_changes``, which
+        checkpoints and config.json keep."""
+        for name, (old, new) in sorted(changes.items()):
+            setattr(self.config, name, new)
+            self.resume_changes.append({"env_step": self.env_steps, "field": name, "from": old,
+                                        "to": new})
 
     def _hold_folder(self) -> None:
         """Before writing into ``logdir``: the run must hold it. A run built directly (not by
@@ -184,7 +322,7 @@ class Finetuner:
         return {"env_id": self.env_id, "variant": self.variant.name, "seed": self.seed,
                 "num_envs": self.num_envs, "pretrained": self.pretrained_source,
                 "finetune": self.config.to_dict(), "torch_threads": torch.get_num_threads(),
-                "resume_changes": list(getattr(self, "resume_changes", []))}
+                "resume_changes": list(self.resume_changes)}
 
     # ----------------------------------------------------------------------- Algorithm 2
     @stop_on_signals
@@ -290,7 +428,7 @@ class Finetuner:
     # -------------------------------------------------------------------------- evaluation
     def evaluate(self, episodes: int = 10, video_path: str | Path | None = None,
                  seed: int | None = None) -> dict[str, Any]:
-        """Run ``episodes`` episodes with the actor's mode (see agents.evaluation.run_episodes)."""
+        """Run ``episodes`` episodes with the actor's mode (agents.run.evaluation)."""
         seed = self.seed + 1_000_000 if seed is None else seed
         self.world_model.eval()
         self.behavior.eval()
@@ -328,7 +466,7 @@ class Finetuner:
             raise ValueError("this Finetuner was loaded with with_replay=False: it cannot save")
         if path is None:
             self._hold_folder()
-        return save_run(self, path)
+        return save_run(self.checkpoint_state(), self.replay, path, self.logdir)
 
     def close(self) -> None:
         """Close the environments and the run logger, and give the run folder back."""

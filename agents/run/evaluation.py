@@ -43,7 +43,7 @@ def _benchmark(env: gym.Env) -> str | None:
     spec = getattr(env, "spec", None)
     if spec is None or spec.id is None:
         return None
-    from agents.config import benchmark_of
+    from agents.model.config import benchmark_of
 
     return benchmark_of(spec.id)
 
