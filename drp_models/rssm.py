@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -90,6 +91,16 @@ class LayerNormGRUCell(nn.Module):
         cand = torch.tanh(reset * cand)
         update = torch.sigmoid(update - 1.0)
         return update * cand + (1.0 - update) * state
+
+
+class _FilterLayers(NamedTuple):
+    """The recurrent halves of the filter's layers: the weights that read s_{t-1} and h_t, and
+    the layers after each first one."""
+
+    w_stoch: Tensor
+    img_rest: list[nn.Module]
+    w_deter: Tensor
+    obs_rest: list[nn.Module]
 
 
 def _dense(in_dim: int, out_dim: int, norm: bool) -> nn.Sequential:
@@ -187,14 +198,56 @@ class RSSM(nn.Module):
             )
         return action.to(ref.dtype)
 
+    # The filter, once: h_t = GRU(h_{t-1}, [s_{t-1}, a_{t-1}]) (``_transition``) and
+    # q(s_t | h_t, e_t) (``_posterior``). The first layer of each is split into its input-side
+    # half (a_{t-1} or e_t, ``_action_input`` / ``_embed_input``), which needs no recursion, so
+    # that ``observe`` computes those halves for all steps at once and ``obs_step`` /
+    # ``img_step`` for one: the same step either way. ``_layers`` takes the recurrent halves
+    # once per call, not once per step.
+    def _layers(self) -> _FilterLayers:
+        return _FilterLayers(self.img_in[0].weight[:, :self.cfg.stoch_dim],
+                             list(self.img_in)[1:],
+                             self.obs_out[0][0].weight[:, :self.cfg.deter],
+                             list(self.obs_out[0])[1:] + [self.obs_out[1]])
+
+    def _action_input(self, act: Tensor) -> Tensor:
+        img_in = self.img_in[0]
+        return F.linear(act, img_in.weight[:, self.cfg.stoch_dim:], img_in.bias)
+
+    def _embed_input(self, embed: Tensor) -> Tensor:
+        obs_in = self.obs_out[0][0]
+        return F.linear(embed, obs_in.weight[:, self.cfg.deter:], obs_in.bias)
+
+    def _transition(self, layers: _FilterLayers, deter: Tensor, stoch: Tensor,
+                    action_input: Tensor) -> Tensor:
+        """h_t from h_{t-1}, s_{t-1} and the action's half of the first layer."""
+        x = _run(layers.img_rest, F.linear(stoch, layers.w_stoch) + action_input)
+        return self.gru(x, deter)
+
+    def _posterior(self, layers: _FilterLayers, deter: Tensor, embed_input: Tensor
+                   ) -> tuple[Tensor, Tensor]:
+        """(sample, logits) of q(s_t | h_t, e_t) from h_t and the embedding's half."""
+        x = _run(layers.obs_rest, F.linear(deter, layers.w_deter) + embed_input)
+        logits = self._logits(x)
+        return self._sample(logits).to(deter.dtype), logits
+
+    def _prior(self, deter: Tensor) -> RSSMState:
+        """p(s_t | h_t), sampled."""
+        logits = self._logits(self.img_out(deter))
+        return RSSMState(deter, self._sample(logits).to(deter.dtype), logits)
+
+    def _check_embed(self, embed: Tensor) -> None:
+        if embed.shape[-1] != self.embed_dim:
+            raise ValueError(
+                f"RSSM expects embed [..., {self.embed_dim}], got {tuple(embed.shape)}"
+            )
+
     def img_step(self, prev: RSSMState, prev_action: Tensor | None) -> RSSMState:
         """Prior step p(z_t | z_{t-1}, a_{t-1})."""
         lead = tuple(prev.deter.shape[:-1])
         act = self._check_action(prev_action, lead, prev.deter)
-        x = self.img_in(torch.cat([prev.stoch, act], -1))
-        deter = self.gru(x, prev.deter)
-        logits = self._logits(self.img_out(deter))
-        return RSSMState(deter, self._sample(logits).to(deter.dtype), logits)
+        deter = self._transition(self._layers(), prev.deter, prev.stoch, self._action_input(act))
+        return self._prior(deter)
 
     def obs_step(
         self,
@@ -206,19 +259,15 @@ class RSSM(nn.Module):
         """One filtering step: returns (posterior q(z_t | z_{t-1}, a_{t-1}, o_t), prior)."""
         lead = tuple(prev.deter.shape[:-1])
         act = self._check_action(prev_action, lead, prev.deter)
+        self._check_embed(embed)
+        deter, stoch = prev.deter, prev.stoch
         if is_first is not None:  # back to initial() (all zeros) where an episode starts
-            keep = (~is_first.to(torch.bool).reshape(lead))[..., None].to(prev.deter.dtype)
-            prev = RSSMState(prev.deter * keep, prev.stoch * keep, prev.logits * keep[..., None])
-            act = act * keep.to(act.dtype)
-        prior = self.img_step(prev, act if self.action_dim else None)
-        if embed.shape[-1] != self.embed_dim:
-            raise ValueError(
-                f"RSSM expects embed [..., {self.embed_dim}], got {tuple(embed.shape)}"
-            )
-        x = self.obs_out(torch.cat([prior.deter, embed.to(prior.deter.dtype)], -1))
-        logits = self._logits(x)
-        post = RSSMState(prior.deter, self._sample(logits).to(prior.deter.dtype), logits)
-        return post, prior
+            keep = (~is_first.to(torch.bool).reshape(lead))[..., None].to(deter.dtype)
+            deter, stoch, act = deter * keep, stoch * keep, act * keep.to(act.dtype)
+        layers = self._layers()
+        deter = self._transition(layers, deter, stoch, self._action_input(act))
+        sample, logits = self._posterior(layers, deter, self._embed_input(embed.to(deter.dtype)))
+        return RSSMState(deter, sample, logits), self._prior(deter)
 
     def observe(
         self,
@@ -229,7 +278,10 @@ class RSSM(nn.Module):
     ) -> tuple[RSSMState, RSSMState]:
         """Filter a sequence. embed [B, T, E]; action [B, T, A] with action[:, t] = a_{t-1}
         (or None when action_dim == 0); is_first [B, T]. Returns (posterior, prior), [B, T, ...].
-        """
+
+        The steps of :meth:`obs_step`, with the input-side halves of the first layers computed
+        for all steps at once and the prior's head, which the recursion does not read, after
+        the loop."""
         if embed.dim() != 3:
             raise ValueError(f"RSSM.observe expects embed [B, T, E], got {tuple(embed.shape)}")
         b, t = embed.shape[:2]
@@ -242,41 +294,26 @@ class RSSM(nn.Module):
                 f"RSSM.observe expects action [{b}, {t}, {self.action_dim}], got "
                 f"{tuple(action.shape)}"
             )
-        if embed.shape[-1] != self.embed_dim:
-            raise ValueError(
-                f"RSSM expects embed [..., {self.embed_dim}], got {tuple(embed.shape)}"
-            )
+        self._check_embed(embed)
         if state is None:
             state = self.initial(b)
-        # obs_step over the sequence, rearranged (the same function, tests/test_fast_paths.py):
-        # the first layers' input-side halves (a_{t-1}, o_t) for all steps at once, and the
-        # prior's head p(s_t | h_t), which the recursion does not read, after the loop.
         deter, stoch = state.deter, state.stoch
         dtype = deter.dtype
         keep = (~is_first.to(torch.bool))[..., None].to(dtype)  # [B, T, 1]
-        act = self._check_action(action, (b, t), deter) * keep
-        img_in, obs_in = self.img_in[0], self.obs_out[0][0]
-        n_stoch, n_deter = self.cfg.stoch_dim, self.cfg.deter
-        act_part = F.linear(act, img_in.weight[:, n_stoch:], img_in.bias)
-        embed_part = F.linear(embed.to(dtype), obs_in.weight[:, n_deter:], obs_in.bias)
-        w_stoch, w_deter = img_in.weight[:, :n_stoch], obs_in.weight[:, :n_deter]
-        img_rest, obs_rest = list(self.img_in)[1:], list(self.obs_out[0])[1:]
+        action_input = self._action_input(self._check_action(action, (b, t), deter) * keep)
+        embed_input = self._embed_input(embed.to(dtype))
+        layers = self._layers()
         deters, stochs, logits = [], [], []
         for i in range(t):
             k = keep[:, i]
-            deter, stoch = deter * k, stoch * k  # back to initial() where an episode starts
-            x = _run(img_rest, F.linear(stoch, w_stoch) + act_part[:, i])
-            deter = self.gru(x, deter)
-            x = _run(obs_rest, F.linear(deter, w_deter) + embed_part[:, i])
-            post_logits = self._logits(self.obs_out[1](x))
-            stoch = self._sample(post_logits).to(dtype)
+            deter = self._transition(layers, deter * k, stoch * k, action_input[:, i])
+            stoch, post_logits = self._posterior(layers, deter, embed_input[:, i])
             deters.append(deter)
             stochs.append(stoch)
             logits.append(post_logits)
         deter_seq = torch.stack(deters, 1)
-        prior_logits = self._logits(self.img_out(deter_seq))
-        prior = RSSMState(deter_seq, self._sample(prior_logits).to(dtype), prior_logits)
-        return RSSMState(deter_seq, torch.stack(stochs, 1), torch.stack(logits, 1)), prior
+        post = RSSMState(deter_seq, torch.stack(stochs, 1), torch.stack(logits, 1))
+        return post, self._prior(deter_seq)
 
     def imagine(self, state: RSSMState, actions: Tensor | None, horizon: int | None = None
                 ) -> RSSMState:
