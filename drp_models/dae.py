@@ -99,6 +99,21 @@ class Attention(nn.Module):
         return attend(q, k, v, allowed).transpose(1, 2).reshape(n, lq, d)
 
 
+def inter_frame_mask(when: Tensor, keys: Tensor) -> Tensor:
+    """Eq. 16's mask, the one place it is built: place i of a sequence reads place j where
+    ``when`` bool [..., L, L] allows it and j holds a key (``keys`` bool [..., L]); every place
+    reads itself. Returns bool [..., L, L]."""
+    eye = torch.eye(when.shape[-1], dtype=torch.bool, device=when.device)
+    return (when & keys[..., None, :]) | eye
+
+
+def block_masks(time_ok: Tensor, key_ok: Tensor) -> Tensor:
+    """Eq. 16's mask of every token's sequence over the frames, for all blocks of a stack:
+    time_ok bool [B or 1, T, T] (``clip_time``), key_ok bool [B, T, N] -> bool [B, N, T, T]."""
+    b, t, _ = key_ok.shape
+    return inter_frame_mask(time_ok.expand(b, t, t)[:, None], key_ok.permute(0, 2, 1))
+
+
 @dataclass
 class TokenPacking:
     """The tokens of each frame that take part (valid and visible) moved to the front, so that
@@ -167,14 +182,12 @@ class TokenPacking:
         track_clip = clip.expand(b, k, 1).reshape(-1)
         # Eq. 16 on the tracks: frame t reads frame s (and itself), keys where a token is
         clip_ok = time_ok.expand(b, t, t)
-        eye = torch.eye(t, dtype=torch.bool, device=ok.device)
         when = clip_ok[track_clip[:, None, None], track_time[:, :, None], track_time[:, None, :]]
-        eye_track = torch.eye(length, dtype=torch.bool, device=ok.device)
-        track_allowed = (when & track_ok[:, None, :]) | eye_track
+        mat_allowed = inter_frame_mask(clip_ok, ok.new_ones(b, t))  # [MAT]: a key every frame
         return TokenPacking(
             packed_ok, ok, rows, source, track_rows.permute(0, 2, 1).reshape(-1), track_ok,
-            track_time, track_clip, untracks.reshape(-1), (clip_ok | eye)[:, None],
-            track_allowed[:, None])
+            track_time, track_clip, untracks.reshape(-1), mat_allowed[:, None],
+            inter_frame_mask(when, track_ok)[:, None])
 
     def pack(self, x: Tensor) -> Tensor:
         """x [B, T, K, *rest] -> [B, T, V, *rest]."""
@@ -205,11 +218,12 @@ class DualAttentionBlock(nn.Module):
         self.norm_mlp = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
 
-    def forward(self, z: Tensor, key_ok: Tensor, time_ok: Tensor | None = None,
+    def forward(self, z: Tensor, key_ok: Tensor, allowed: Tensor | None = None,
                 mat_only: bool = False, packing: TokenPacking | None = None,
                 rows: Tensor | None = None) -> Tensor:
-        """z [B, T, N, d]; key_ok bool [B, T, N]: which tokens may be attended; time_ok bool
-        [B, T, T] (optional): frame t may read frame s (default: s <= t, one causal clip).
+        """z [B, T, N, d]; key_ok bool [B, T, N]: which tokens may be attended; allowed bool
+        [B, N, T, T]: the inter-frame attention's mask (:func:`block_masks`, built once for all
+        blocks; default: one causal clip).
 
         ``packing``: z holds [MAT] and the packed tokens of :class:`TokenPacking` (N = 1 + V);
         the inter-frame attention, which follows each keypoint across frames, then runs on
@@ -242,15 +256,15 @@ class DualAttentionBlock(nn.Module):
             if packing is not None and not mat_only:  # on the tracks of the tokens taking part
                 y = self._inter_on_tracks(qkv, packing)
             else:
-                if time_ok is None:
-                    time_ok = torch.ones(t, t, dtype=torch.bool, device=z.device).tril()[None]
-                when = time_ok.expand(b, t, t)[:, None].expand(-1, n, -1, -1)
-                keys = key_ok.permute(0, 2, 1).reshape(b * n, 1, 1, t)
-                eye = torch.eye(t, dtype=torch.bool, device=z.device)
-                allowed = (when.reshape(b * n, 1, t, t) & keys) | eye  # Eq. 16 causal mask;
-                # self always allowed
+                if packing is not None:  # [MAT] alone
+                    mask = packing.mat_allowed
+                else:
+                    if allowed is None:
+                        causal = torch.ones(t, t, dtype=torch.bool, device=z.device).tril()
+                        allowed = block_masks(causal[None], key_ok)
+                    mask = allowed[:, :n].reshape(b * n, 1, t, t)
                 qkv = qkv.permute(0, 2, 1, 3).reshape(b * n, t, 3 * d)
-                y = attend_stacked(qkv, self.inter.heads, allowed)
+                y = attend_stacked(qkv, self.inter.heads, mask)
                 y = y.reshape(b, n, t, d).permute(0, 2, 1, 3)
             if rows is not None:
                 z, y = _take_rows(z, rows), _take_rows(y, rows)
@@ -359,11 +373,12 @@ class DualAttentionEncoder(nn.Module):
             tok, mat = tok + temp, mat + temp
         z = torch.cat([mat, tok], 2)
         key_ok = torch.cat([torch.ones_like(ok[..., :1]), ok], 2)
+        allowed = None if packing is not None else block_masks(time_ok, key_ok)
         # Without intra-frame attention [MAT] pools the last block's token outputs (below).
         mat_only = not tokens and self.cfg.use_intra
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            z = block(z, key_ok, time_ok, mat_only=mat_only and i == last, packing=packing)
+            z = block(z, key_ok, allowed, mat_only=mat_only and i == last, packing=packing)
         if not self.cfg.use_intra:  # [MAT] reads its frame by a mean of the valid tokens
             weight = ok[..., None].to(z.dtype)
             pooled = (z[:, :, 1:] * weight).sum(2) / weight.sum(2).clamp(min=1.0)

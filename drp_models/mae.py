@@ -18,7 +18,13 @@ from torch import Tensor, nn
 
 from drp_envs.atomic import ATOMIC_KEYS
 from drp_models.config import DAEConfig
-from drp_models.dae import CoordinateEmbedding, DualAttentionBlock, DualAttentionEncoder, clip_time
+from drp_models.dae import (
+    CoordinateEmbedding,
+    DualAttentionBlock,
+    DualAttentionEncoder,
+    block_masks,
+    clip_time,
+)
 from drp_models.squared_error import squared_error_sum
 
 
@@ -118,11 +124,12 @@ class MotionMAE(nn.Module):
         mat = self.dec_in(out.mat)[:, :, None] + temp
         z = torch.cat([mat, tok], 2)
         key_ok = torch.cat([torch.ones_like(valid[..., :1]), valid], 2)
+        allowed = block_masks(time_ok, key_ok)  # Eq. 16, once for all blocks
         if rows is not None:  # the same tokens among the decoder's rows ([MAT] first)
             rows = rows + torch.div(rows, k, rounding_mode="floor") + 1
         last = len(self.dec_blocks) - 1
         for i, block in enumerate(self.dec_blocks):
-            z = block(z, key_ok, time_ok, rows=rows if i == last else None)
+            z = block(z, key_ok, allowed, rows=rows if i == last else None)
         return z if rows is not None else z[:, :, 1:]
 
     def _patches(self, tokens: Tensor) -> Tensor:
