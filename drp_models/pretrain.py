@@ -198,146 +198,178 @@ def pretrain(cfg: PretrainConfig, logdir: str | Path, take_over: bool = False) -
 
 
 def _pretrain(cfg: PretrainConfig, logdir: Path) -> Path:
-    from drp_models.model import DRPModel
-
+    """Algorithm 1 in its stages: build the run (lines 1-2), resume it, train, write the
+    weights."""
     _refuse_other_runs(logdir)
-    ctx = init_distributed()
-    device = pick_device(cfg.device, ctx)
-    if cfg.keep_freed_memory:
-        keep_freed_memory(device)
-    if cfg.batch_size % ctx.world_size:
-        raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the "
-                         f"{ctx.world_size} DDP processes")
-    model_cfg = cfg.model_config()
-    torch.manual_seed(cfg.seed + ctx.rank)
-    np.random.seed(cfg.seed + ctx.rank)
-    random.seed(cfg.seed + ctx.rank)
+    run = _PretrainRun(cfg, logdir)
+    run.resume()
+    run.train()
+    return run.finish()
 
-    # Line 1: initialize DAE (zeta), latent dynamics model (theta), image encoder and decoder.
-    model = DRPModel(model_cfg).to(device)
-    inplace_activations(model, cfg.inplace_activations)
-    optimizer = adam(model.parameters(), cfg.lr, cfg.adam_eps, cfg.fused_adam)
-    masking = torch.Generator(device=device)  # draws the MAE masks (Eq. 5)
-    masking.manual_seed(cfg.seed * 1000 + ctx.rank)
-    # Line 2: load the unlabeled video dataset D.
-    sampler = _open_sampler(cfg, model_cfg, logdir, ctx)
 
-    step = 0
-    resume_log: list[dict[str, Any]] = []
-    # the newest checkpoint that loads; a damaged one is set aside (by rank 0) with a warning
-    found = load_newest_good(logdir, lambda path: _read_checkpoint(path, device),
-                             set_aside_bad=ctx.rank == 0)
-    if found is not None:
+class _PretrainRun:
+    """One pre-training run on one rank: the model of line 1, its optimizer, the MAE masking
+    generator, the clip sampler of line 2, the step reached and the settings changed on
+    resume."""
+
+    def __init__(self, cfg: PretrainConfig, logdir: Path) -> None:
+        from drp_models.model import DRPModel
+
+        self.cfg, self.logdir = cfg, logdir
+        self.ctx = ctx = init_distributed()
+        self.device = device = pick_device(cfg.device, ctx)
+        if cfg.keep_freed_memory:
+            keep_freed_memory(device)
+        if cfg.batch_size % ctx.world_size:
+            raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the "
+                             f"{ctx.world_size} DDP processes")
+        self.model_cfg = cfg.model_config()
+        torch.manual_seed(cfg.seed + ctx.rank)
+        np.random.seed(cfg.seed + ctx.rank)
+        random.seed(cfg.seed + ctx.rank)
+        # Line 1: initialize DAE (zeta), latent dynamics model (theta), image encoder, decoder.
+        self.model = DRPModel(self.model_cfg).to(device)
+        inplace_activations(self.model, cfg.inplace_activations)
+        self.optimizer = adam(self.model.parameters(), cfg.lr, cfg.adam_eps, cfg.fused_adam)
+        self.masking = torch.Generator(device=device)  # draws the MAE masks (Eq. 5)
+        self.masking.manual_seed(cfg.seed * 1000 + ctx.rank)
+        # Line 2: load the unlabeled video dataset D.
+        self.sampler = _open_sampler(cfg, self.model_cfg, logdir, ctx)
+        self.step = 0
+        self.resume_log: list[dict[str, Any]] = []
+
+    def resume(self) -> None:
+        """Continue from the newest checkpoint that loads (a damaged one is set aside by rank 0
+        with a warning): weights, optimizer, step and, on as many ranks as before, the random
+        streams; the settings changed on resume applied and recorded."""
+        cfg, logdir, ctx = self.cfg, self.logdir, self.ctx
+        found = load_newest_good(logdir, lambda path: _read_checkpoint(path, self.device),
+                                 set_aside_bad=ctx.rank == 0)
+        if found is None:
+            return
         state = found[0]
-        diffs = config_differences(state["model_config"], config_to_dict(model_cfg))
+        diffs = config_differences(state["model_config"], config_to_dict(self.model_cfg))
         if diffs:
             raise ValueError(f"{logdir} holds a run of another model ({'; '.join(diffs)}); "
                              "use a new --logdir")
-        resume_log = list(state.get("resume_changes", []))
+        self.resume_log = list(state.get("resume_changes", []))
         changes = resume_changes(state.get("pretrain_config", {}), cfg, logdir)
         for name, (old, new) in changes.items():
-            resume_log.append({"step": int(state["step"]), "field": name, "from": old,
-                               "to": new})
+            self.resume_log.append({"step": int(state["step"]), "field": name, "from": old,
+                                    "to": new})
         if ctx.rank == 0:  # as drp finetune says it
             print(f"resuming {logdir} at step {int(state['step'])} (checkpoint {found[1]})",
                   flush=True)
             for name, (old, new) in changes.items():
                 print(f"applied on resume: {name} {old!r} -> {new!r}", flush=True)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        step = int(state["step"])
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step = int(state["step"])
         if state["world_size"] == ctx.world_size:
             mine = state["ranks"][ctx.rank]
             restore_rng_state(mine["rng"])
-            masking.set_state(mine["masking"].cpu())
-            sampler.load_state_dict(mine["sampler"]["state_dict"])
+            self.masking.set_state(mine["masking"].cpu())
+            self.sampler.load_state_dict(mine["sampler"]["state_dict"])
         elif ctx.rank == 0:
             print(f"resuming a {state['world_size']}-process run on {ctx.world_size}: weights, "
                   "optimizer and step restored, random streams re-seeded", file=sys.stderr)
-    losses = _Losses(model)
-    if ctx.enabled:
-        losses = DistributedDataParallel(
-            losses, device_ids=[device.index] if device.type == "cuda" else None,
-            find_unused_parameters=True,  # each stage of the schedule trains part of the model
-        )
-    logger = RunLogger(logdir, config={**cfg.to_dict(), "torch_threads": torch.get_num_threads(),
-                                       "resume_changes": resume_log},
-                       resume_step=step, rank=ctx.rank)
-    amp = cfg.autocast(device)
-    local_batch = cfg.batch_size // ctx.world_size
-    bar = tqdm(total=cfg.steps, initial=step, desc="pretrain", unit="step",
-               disable=not cfg.progress or ctx.rank != 0)
-    sums: dict[str, list[float]] = {}  # metric -> [sum, count] since the last log entry
-    count, tick = 0, time.perf_counter()
 
-    def save(at: int) -> None:
-        ranks = gather({"rng": capture_rng_state(), "masking": masking.get_state(),
-                         "sampler": {"state_dict": sampler.state_dict()},
-                         "param_checksum": param_checksum(model)}, ctx)
+    def save(self, at: int) -> None:
+        """A checkpoint at step ``at`` (every rank's random streams, gathered to rank 0)."""
+        ctx, model = self.ctx, self.model
+        ranks = gather({"rng": capture_rng_state(), "masking": self.masking.get_state(),
+                        "sampler": {"state_dict": self.sampler.state_dict()},
+                        "param_checksum": param_checksum(model)}, ctx)
         if len({r["param_checksum"] for r in ranks}) > 1:
             raise RuntimeError(f"DDP ranks hold different parameters at step {at}")
         if ctx.rank == 0:
-            save_checkpoint(checkpoint_path(logdir, at), {
+            save_checkpoint(checkpoint_path(self.logdir, at), {
                 "format": CHECKPOINT_FORMAT,
-                "step": at, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "model_config": config_to_dict(model_cfg), "pretrain_config": cfg.to_dict(),
-                "world_size": ctx.world_size, "ranks": ranks, "resume_changes": resume_log,
+                "step": at, "model": model.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "model_config": config_to_dict(self.model_cfg),
+                "pretrain_config": self.cfg.to_dict(), "world_size": ctx.world_size,
+                "ranks": ranks, "resume_changes": self.resume_log,
             })
-            prune_checkpoints(logdir, keep=cfg.keep_checkpoints)
+            prune_checkpoints(self.logdir, keep=self.cfg.keep_checkpoints)
 
-    model.train()
-    while step < cfg.steps and not stop_agreed(ctx, device):  # Line 3: for every iteration
-        # Line 4: randomly sample videos o_{1:T} ~ D (pixels + their atomic actions).
-        batch = _to_device(sampler.sample(local_batch), device)
-        # Lines 5-8 (flow, foreground mask M_1, K tracked keypoints, patches u_t^k) are not redone
-        # here: `drp extract` precomputed them once per video; the batch carries u_t^k as
-        # atomic_flow / atomic_coords / atomic_mask.
-        stages = stages_at(cfg, model_cfg, step)
-        with amp:
-            # Lines 9-10: tokenize u_t^k, prepend [MAT], encode with the DAE (+ L_MAE, Eq. 5).
-            # Line 11: a^agg_t from the updated [MAT]. Line 12: z_t ~ q(z_t | z_{t-1}, a^agg_{t-1},
-            # o_t). Line 13: L_dyn of Eq. 6. (All inside DRPModel.losses, per `stages`.)
-            loss, metrics = losses(batch, masking, stages, cfg.decode_fraction)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        optimizer.step()
-        step += 1
+    def train(self) -> None:
+        """Lines 3-13 until ``cfg.steps`` or a stop signal, logging and saving as configured."""
+        cfg, ctx, device, model = self.cfg, self.ctx, self.device, self.model
+        losses: torch.nn.Module = _Losses(model)
+        if ctx.enabled:
+            losses = DistributedDataParallel(
+                losses, device_ids=[device.index] if device.type == "cuda" else None,
+                find_unused_parameters=True,  # each stage of the schedule trains part of it
+            )
+        self.logger = RunLogger(self.logdir, config={
+            **cfg.to_dict(), "torch_threads": torch.get_num_threads(),
+            "resume_changes": self.resume_log}, resume_step=self.step, rank=ctx.rank)
+        amp = cfg.autocast(device)
+        local_batch = cfg.batch_size // ctx.world_size
+        bar = tqdm(total=cfg.steps, initial=self.step, desc="pretrain", unit="step",
+                   disable=not cfg.progress or ctx.rank != 0)
+        sums: dict[str, list[float]] = {}  # metric -> [sum, count] since the last log entry
+        count, tick = 0, time.perf_counter()
+        model.train()
+        while self.step < cfg.steps and not stop_agreed(ctx, device):  # Line 3: every iteration
+            # Line 4: randomly sample videos o_{1:T} ~ D (pixels + their atomic actions).
+            batch = _to_device(self.sampler.sample(local_batch), device)
+            # Lines 5-8 (flow, foreground mask M_1, K tracked keypoints, patches u_t^k) are not
+            # redone here: `drp extract` precomputed them once per video; the batch carries
+            # u_t^k as atomic_flow / atomic_coords / atomic_mask.
+            stages = stages_at(cfg, self.model_cfg, self.step)
+            with amp:
+                # Lines 9-10: tokenize u_t^k, prepend [MAT], encode with the DAE (+ L_MAE,
+                # Eq. 5). Line 11: a^agg_t from the updated [MAT]. Line 12: z_t ~ q(z_t |
+                # z_{t-1}, a^agg_{t-1}, o_t). Line 13: L_dyn of Eq. 6. (All inside
+                # DRPModel.losses, per `stages`.)
+                loss, metrics = losses(batch, self.masking, stages, cfg.decode_fraction)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            self.optimizer.step()
+            self.step += 1
+            step = self.step
+            for k, v in {**metrics, "grad_norm": grad_norm}.items():
+                total = sums.setdefault(k, [0.0, 0])
+                total[0], total[1] = total[0] + float(v), total[1] + 1
+            count += 1
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                now = time.perf_counter()
+                means = mean_over_ranks({k: v / n for k, (v, n) in sums.items()}, ctx, device)
+                means["clips_per_s"] = count * cfg.batch_size / max(now - tick, 1e-9)
+                means["stage_recompose"] = float("recompose" in stages)
+                self.logger.log(step, {f"pretrain/{k}": v for k, v in means.items()})
+                bar.set_postfix(loss=f"{means['loss']:.3f}", refresh=False)
+                sums, count, tick = {}, 0, now
+            if step % cfg.save_every == 0 or step == cfg.steps:
+                self.save(step)
+            bar.update(1)
+        bar.close()
 
-        for k, v in {**metrics, "grad_norm": grad_norm}.items():
-            total = sums.setdefault(k, [0.0, 0])
-            total[0], total[1] = total[0] + float(v), total[1] + 1
-        count += 1
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            now = time.perf_counter()
-            means = mean_over_ranks({k: v / n for k, (v, n) in sums.items()}, ctx, device)
-            means["clips_per_s"] = count * cfg.batch_size / max(now - tick, 1e-9)
-            means["stage_recompose"] = float("recompose" in stages)
-            logger.log(step, {f"pretrain/{k}": v for k, v in means.items()})
-            bar.set_postfix(loss=f"{means['loss']:.3f}", refresh=False)
-            sums, count, tick = {}, 0, now
-        if step % cfg.save_every == 0 or step == cfg.steps:
-            save(step)
-        bar.update(1)
-    bar.close()
-
-    out = logdir / "pretrained"
-    if step < cfg.steps:  # stopped by a signal: keep the step reached, not final weights
-        if step % cfg.save_every:  # the same on every rank: save() gathers from all of them
-            save(step)
-        logger.close()
+    def finish(self) -> Path:
+        """The pre-trained weights in ``logdir/pretrained`` (with their model card and the loss
+        plot), once every step is made; a run stopped by a signal keeps its step in a
+        checkpoint and writes no weights."""
+        cfg, ctx, step = self.cfg, self.ctx, self.step
+        out = self.logdir / "pretrained"
+        if step < cfg.steps:  # stopped by a signal: keep the step reached, not final weights
+            if step % cfg.save_every:  # the same on every rank: save() gathers from all
+                self.save(step)
+            self.logger.close()
+            leave(ctx)
+            return out
+        if ctx.rank == 0:
+            atomic = dataclasses.asdict(self.sampler.config)
+            save_pretrained(self.model, out, extra={"atomic": atomic, "steps": step,
+                                                    "pretrain": cfg.to_dict()},
+                            model_card=model_card(cfg, step, atomic))
+            plot_losses(self.logdir)
+        self.logger.close()
+        barrier(ctx)
         leave(ctx)
         return out
-    if ctx.rank == 0:
-        atomic = dataclasses.asdict(sampler.config)
-        save_pretrained(model, out, extra={"atomic": atomic, "steps": step,
-                                           "pretrain": cfg.to_dict()},
-                        model_card=model_card(cfg, step, atomic))
-        plot_losses(logdir)
-    logger.close()
-    barrier(ctx)
-    leave(ctx)
-    return out
 
 
 if __name__ == "__main__":  # python -m drp_models.pretrain: the arguments of drp pretrain
