@@ -330,10 +330,9 @@ def ablation_table(task: str, numbers: dict[str, dict], missing: list[str]) -> s
 def plot_ablation(task: str, numbers: dict[str, dict], out: Path) -> Path:
     """Final return of every variant: a bar at its mean, a dot per seed, drp's mean and the
     random policy's as vertical lines."""
-    import matplotlib
+    from drp_models.runtime.figures import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     names = [v for v in numbers if v != "random policy"]
     fig, ax = plt.subplots(figsize=(7.0, 0.45 * len(names) + 1.4), dpi=120)
@@ -363,12 +362,10 @@ def plot_ablation(task: str, numbers: dict[str, dict], out: Path) -> Path:
 def plot_task(args: argparse.Namespace, task: str, variants: list[str], seeds: list[int],
               randoms: dict[int, dict], out: Path) -> Path:
     """Evaluation curves of one task: mean over seeds, min-max band, random policy dashed."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from agents.apps.plotting import aggregate, run_curve
+    from drp_models.runtime.figures import pyplot
+
+    plt = pyplot()
 
     metaworld = any(r.get("success_rate") is not None for r in randoms.values())
     panels = [("eval/return", "mean evaluation return")]

@@ -68,6 +68,7 @@ from benchmarks.probing import probe  # noqa: E402
 from benchmarks.transfer_data import DEFAULT_DIR, DataSpec, load, split  # noqa: E402
 from drp_envs.atomic import ATOMIC_KEYS  # noqa: E402
 from drp_envs.registration import ENV_IDS  # noqa: E402
+from drp_models.runtime.figures import pyplot  # noqa: E402
 
 AGG_WINDOW = 25  # FinetuneConfig.agg_window: a^agg reads blocks of 25 steps, as in fine-tuning
 GROUPS = ("positions", "velocities")
@@ -434,10 +435,7 @@ def world_model_table(results: list[dict[str, Any]]) -> str:
 def plot_world_model(results: list[dict[str, Any]], out: Path) -> Path:
     """Curves of image NLL and 5-step open-loop error over updates: mean and min-max over
     seeds, one panel row per env."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     envs = list(dict.fromkeys(r["env"] for r in results))
     runs = list(dict.fromkeys(r["run"] for r in results))

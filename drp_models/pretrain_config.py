@@ -13,7 +13,6 @@ L_dyn only, whatever the schedule.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
@@ -129,9 +128,7 @@ class PretrainConfig:
 
     def autocast(self, device: torch.device) -> AbstractContextManager:
         """The precision region of the losses on ``device`` (``amp``, ``cpu_bf16``)."""
-        if not self.amp:
-            return contextlib.nullcontext()
-        return autocast(device, cpu=self.cpu_bf16)
+        return autocast(device, cpu=self.cpu_bf16, enabled=self.amp)
 
     def model_config(self) -> ModelConfig:
         """The model config of the run: ``model`` if given, else the preset's."""

@@ -9,16 +9,14 @@ from typing import Any
 from drp_models.config import config_to_dict, get_preset
 from drp_models.pretrain_config import PretrainConfig
 from drp_models.pretrained import config_differences
+from drp_models.runtime.figures import pyplot
 from drp_models.runtime.run_folder import read_metrics
 
 
 def plot_losses(logdir: str | Path, out: str | Path | None = None) -> Path | None:
     """Plot every logged metric whose name contains "loss" to ``logdir/losses.png``, written
     atomically (a full disk or an unwritable folder is a one-line ``FileWriteError``)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from drp_models.runtime.atomic_write import atomic_write
 

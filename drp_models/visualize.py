@@ -19,22 +19,20 @@ import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+import torch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+from drp_envs.atomic import ATOMIC_KEYS, FRAME_KEYS, TokenSpec
+from drp_envs.output_paths import folder_problem
+from drp_models.data.sampler import ClipSampler
+from drp_models.model import DRPModel
+from drp_models.networks import postprocess
+from drp_models.runtime.atomic_write import atomic_write
+from drp_models.runtime.command_errors import report, user_error_message
+from drp_models.runtime.device import default_device
+from drp_models.runtime.figures import pyplot
 
-from drp_envs.atomic import ATOMIC_KEYS, FRAME_KEYS, TokenSpec  # noqa: E402
-from drp_envs.output_paths import folder_problem  # noqa: E402
-from drp_models.data.sampler import ClipSampler  # noqa: E402
-from drp_models.model import DRPModel  # noqa: E402
-from drp_models.networks import postprocess  # noqa: E402
-from drp_models.runtime.atomic_write import atomic_write  # noqa: E402
-from drp_models.runtime.command_errors import report, user_error_message  # noqa: E402
-from drp_models.runtime.device import default_device  # noqa: E402
-
+plt = pyplot()
 CACHE_DIR = "atomic-cache"  # inside the output folder: where raw videos are extracted
 
 

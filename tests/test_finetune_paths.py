@@ -1,7 +1,6 @@
 """Fine-tuning paths that learning depends on: one a^agg for acting and training, the prefill
 hand-off, which parameters L_action trains (z_grad), and return normalisation."""
 
-from contextlib import nullcontext
 
 import gymnasium as gym
 import numpy as np
@@ -143,7 +142,7 @@ def test_a_agg_from_the_replay_matches_acting(acted_on_walker, precision):
     if precision == "bf16":
         region = torch.autocast("cpu", dtype=torch.bfloat16)
     else:
-        region = autocast(wm.device, cpu=cfg.cpu_bf16_world_model) if cfg.amp else nullcontext()
+        region = autocast(wm.device, cpu=cfg.cpu_bf16_world_model, enabled=cfg.amp)
     with torch.no_grad(), region:
         trained = wm.aggregate(wm.to_torch(batch), replay.context).float()
     want = acted[torch.as_tensor(batch["reward"][:, replay.context:]).long()]

@@ -21,6 +21,7 @@ from agents.run.evaluation import random_policy, run_episodes
 from agents.run.finetuner import Finetuner
 from agents.run.persistence import ResumeMismatchError
 from drp_models.runtime.atomic_write import atomic_write, write_text
+from drp_models.runtime.figures import pyplot
 
 DEMO_ENV = "DRP/Reach-v0"
 DEMO_PRETRAINED = "drp-small-sim"
@@ -60,10 +61,7 @@ def learning_curve_figure(
     """The demo's figure (a matplotlib Figure, 1200 x 456 pixels at its 120 dpi): the evaluation
     return (:func:`curve_points`, the first line of the left axes), the training episodes' returns
     and the random policy's score on the left; the fine-tuning losses on the right."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
     axes[0].plot(*curve_points(logdir, final), "o-", label="DRP agent (actor mode)")
@@ -98,8 +96,7 @@ def write_learning_curve(
 ) -> Path:
     """Save :func:`learning_curve_figure` as a PNG, atomically (a full disk or an unwritable
     folder is a one-line ``FileWriteError``); returns ``out_png``."""
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig = learning_curve_figure(logdir, random_score, final, env_id)
     try:
         with atomic_write(out_png) as f:

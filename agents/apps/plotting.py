@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from drp_models.runtime.atomic_write import atomic_write
+from drp_models.runtime.figures import pyplot
 from drp_models.runtime.run_folder import CONFIG_FILE, METRICS_FILE, read_metrics
 
 _SEED_SUFFIX = re.compile(r"[-_.](?:seed|s)[-_=]?\d+$")
@@ -172,10 +173,7 @@ def plot_runs(
         seen = sorted({k for run in runs for e in read_metrics(run) for k in e} - {"step", "time"})
         raise ValueError(f"no run logged {metric!r}; metrics found: {seen}")
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     for label, curves in sorted(groups.items()):

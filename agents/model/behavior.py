@@ -24,7 +24,6 @@ Details:
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import math
 
@@ -193,7 +192,7 @@ class ActorCritic(nn.Module):
         rows = sample_rows(flat.deter.shape[0], cfg.imagine_fraction, None, device)
         if rows is not None:  # imagination from a random subset of the starts
             flat = flat.index(rows)
-        with autocast(device, cpu=cfg.cpu_bf16) if cfg.amp else contextlib.nullcontext():
+        with autocast(device, cpu=cfg.cpu_bf16, enabled=cfg.amp):
             actor_loss, critic_loss, metrics = self.losses(world_model, flat)
         actor_params = list(self.actor.parameters())
         critic_params = list(self.critic.parameters())

@@ -319,7 +319,7 @@ class WorldModel(nn.Module):
         losses: dict[str, Tensor] = {}
         b, t = pixels.shape[:2]
         decode = sample_frames(b, t, cfg.decode_fraction, self.generator, self.device)
-        with autocast(self.device, cpu=cfg.cpu_bf16_world_model) if cfg.amp else _null():
+        with autocast(self.device, cpu=cfg.cpu_bf16_world_model, enabled=cfg.amp):
             z_feat = image_embed = None
             if self.pretrained is not None:
                 if self.variant.uses_dae:
@@ -467,9 +467,3 @@ class WorldModel(nn.Module):
             self.intrinsic.load_state_dict(state["intrinsic"])
         self.generator.set_state(state["generator"].cpu())  # a CPU ByteTensor on every device
         self.updates = int(state.get("updates", 0))
-
-
-def _null():
-    import contextlib
-
-    return contextlib.nullcontext()

@@ -23,10 +23,14 @@ def default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
-def autocast(device: torch.device | str, cpu: bool = False) -> AbstractContextManager:
+def autocast(device: torch.device | str, cpu: bool = False, enabled: bool = True
+             ) -> AbstractContextManager:
     """bf16 autocast on CUDA; on CPU only with ``cpu=True`` and a CPU with native bf16
-    (otherwise a no-op context: emulated bf16 is many times slower than float32)."""
+    (otherwise a no-op context: emulated bf16 is many times slower than float32).
+    ``enabled=False`` (a config's ``amp`` off): a no-op context everywhere."""
     device = torch.device(device)
+    if not enabled:
+        return contextlib.nullcontext()
     if device.type == "cuda":
         return torch.autocast(device_type="cuda", dtype=torch.bfloat16)
     if cpu and device.type == "cpu" and cpu_bf16_supported():
