@@ -7,15 +7,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from agents.model.config import FinetuneConfig
+from agents.model.config import FinetuneConfig, FinetunePerformance
 from drp_envs.atomic import AtomicConfig
 from drp_envs.config_fields import PositiveInt, field_specs, undeclared_fields
 from drp_models.config import DAEConfig, ImageConfig, ModelConfig, RSSMConfig
 from drp_models.overrides import override
 from drp_models.pretrain_config import PretrainConfig
 
-CONFIGS = (FinetuneConfig, PretrainConfig, ModelConfig, DAEConfig, RSSMConfig, ImageConfig,
-           AtomicConfig)
+CONFIGS = (FinetuneConfig, FinetunePerformance, PretrainConfig, ModelConfig, DAEConfig,
+           RSSMConfig, ImageConfig, AtomicConfig)
 
 
 def test_every_field_of_every_config_declares_its_type_and_range():
@@ -86,7 +86,8 @@ def test_a_value_outside_the_declaration_is_refused_naming_the_field(cls, name):
         _one_line_naming(err, name)
 
 
-@pytest.mark.parametrize("name", [n for n in field_specs(FinetuneConfig) if n != "rssm"])
+@pytest.mark.parametrize("name", [n for n in field_specs(FinetuneConfig)
+                                  if n not in ("rssm", "performance")])
 def test_finetune_for_env_checks_every_field(name):
     for value in bad_values(field_specs(FinetuneConfig)[name]):
         with pytest.raises(ValueError) as err:
@@ -94,7 +95,8 @@ def test_finetune_for_env_checks_every_field(name):
         _one_line_naming(err, name)
 
 
-SECTIONS = [(FinetuneConfig, "rssm", RSSMConfig), (ModelConfig, "dae", DAEConfig),
+SECTIONS = [(FinetuneConfig, "rssm", RSSMConfig),
+            (FinetuneConfig, "performance", FinetunePerformance), (ModelConfig, "dae", DAEConfig),
             (ModelConfig, "rssm", RSSMConfig), (ModelConfig, "image", ImageConfig)]
 
 

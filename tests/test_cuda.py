@@ -26,7 +26,7 @@ def test_finetune_update_under_bf16_autocast_with_the_intrinsic_bonus():
 
     torch.manual_seed(0)
     cfg = FinetuneConfig.for_env("DRP/WalkerRun-v0", "tiny", agg_window=4)
-    assert cfg.amp and cfg.intrinsic_weight > 0
+    assert cfg.performance.amp and cfg.intrinsic_weight > 0
     wm = WorldModel(cfg, get_variant("drp"), 6, DRPModel(get_preset("small")), device="cuda")
     ac = ActorCritic(wm.rssm.feature_dim, 6, cfg).to("cuda")
     for seed in range(2):

@@ -142,7 +142,8 @@ def test_a_agg_from_the_replay_matches_acting(acted_on_walker, precision):
     if precision == "bf16":
         region = torch.autocast("cpu", dtype=torch.bfloat16)
     else:
-        region = autocast(wm.device, cpu=cfg.cpu_bf16_world_model, enabled=cfg.amp)
+        speed = cfg.performance
+        region = autocast(wm.device, cpu=speed.cpu_bf16_world_model, enabled=speed.amp)
     with torch.no_grad(), region:
         trained = wm.aggregate(wm.to_torch(batch), replay.context).float()
     want = acted[torch.as_tensor(batch["reward"][:, replay.context:]).long()]

@@ -33,7 +33,8 @@ def test_for_env_picks_benchmark_defaults():
     assert (mw.rssm.deter, mw.rssm.stoch, mw.rssm.classes, mw.actor_units,
             mw.actor_layers) == (1024, 32, 32, 400, 4)
     small = FinetuneConfig.for_env("DRP/Reach-v0", "small", seq_len="12", amp="false")
-    assert (small.rssm.deter, small.seq_len, small.amp, small.horizon) == (200, 12, False, 15)
+    assert (small.rssm.deter, small.seq_len, small.performance.amp, small.horizon) == (
+        200, 12, False, 15)
     assert FinetuneConfig.for_env("DRP/Reach-v0", "small", **{"rssm.deter": "64"}).rssm.deter == 64
     with pytest.raises(ValueError, match="unknown field of FinetuneConfig"):
         FinetuneConfig.for_env("DRP/Reach-v0", "small", nonsense=1)
@@ -68,7 +69,7 @@ def test_end_to_end_train_evaluate_resume(small_pretrained, tmp_path):
     assert ft.env_steps == 0 and ft.config.seq_len == 6
     elus = [m for net in (ft.world_model, ft.behavior) for m in net.modules()
             if isinstance(m, torch.nn.ELU)]
-    assert elus and all(m.inplace for m in elus)  # config.inplace_activations, on by default
+    assert elus and all(m.inplace for m in elus)  # performance.inplace_activations, on by default
     out = ft.train(60, progress=False)
     # 30 prefill steps, then 2 warm-up updates and one update every 10 env steps
     assert out["env_steps"] == ft.env_steps == 60
@@ -150,3 +151,17 @@ def test_resume_after_a_real_kill(small_pretrained, tmp_path):
     ft.train(step + 5, progress=False)
     assert ft.env_steps == step + 5
     ft.close()
+
+
+def test_performance_switches_are_a_section_read_by_their_old_names_too():
+    """How a run computes is FinetuneConfig.performance; ``amp=false`` (the top-level name of
+    earlier versions, as in run folders they wrote) still sets it."""
+    new = FinetuneConfig.for_env("DRP/Reach-v0", "tiny", **{"performance.amp": "false"})
+    old = FinetuneConfig.for_env("DRP/Reach-v0", "tiny", amp="false", memory_check=False)
+    assert not new.performance.amp and not old.performance.amp
+    assert not old.performance.memory_check and new.performance.memory_check
+    assert "amp" not in new.to_dict() and new.to_dict()["performance"]["amp"] is False
+    stored = {k: v for k, v in old.to_dict().items() if k != "performance"}
+    stored.update(old.to_dict()["performance"])  # a config.json of an earlier version
+    assert FinetuneConfig.from_dict(stored) == old
+    assert FinetuneConfig.from_dict(old.to_dict()) == old

@@ -153,7 +153,7 @@ def test_online_filter_reproduces_the_training_posterior(drp_world_model, monkey
 
     monkeypatch.setattr(RSSM, "_sample", mode)
     wm = drp_world_model
-    monkeypatch.setattr(wm.config, "amp", False)
+    monkeypatch.setattr(wm.config.performance, "amp", False)
     raw = make_batch(b=2, t=5, seed=4)
     raw["is_first"][1, 3] = True  # an episode boundary inside the second sequence
     batch = wm.to_torch(raw)

@@ -136,9 +136,9 @@ class ActorCritic(nn.Module):
         self.return_norm = ReturnNormalizer(config.return_norm_decay, config.return_norm_low,
                                             config.return_norm_high, config.return_norm_limit)
         self.actor_opt = adam(self.actor.parameters(), config.actor_lr, config.adam_eps,
-                              config.fused_adam)
+                              config.performance.fused_adam)
         self.critic_opt = adam(self.critic.parameters(), config.critic_lr, config.adam_eps,
-                               config.fused_adam)
+                               config.performance.fused_adam)
         self.updates = 0
 
     def imagine(self, world_model: nn.Module, start: RSSMState, horizon: int
@@ -185,14 +185,15 @@ class ActorCritic(nn.Module):
         """Imagine from the posterior ``start`` [B, T] (flattened; ``imagine_fraction`` of its
         states, drawn at random, when that is below 1) and update critic and actor.
 
-        Under bf16 autocast on CUDA (``amp``) and on CPUs with native bf16 (``cpu_bf16``)."""
+        Under bf16 autocast on CUDA (``performance.amp``) and on CPUs with native bf16
+        (``performance.cpu_bf16``)."""
         cfg = self.config
         flat = start.detach().reshape_lead(-1)
         device = flat.deter.device
         rows = sample_rows(flat.deter.shape[0], cfg.imagine_fraction, None, device)
         if rows is not None:  # imagination from a random subset of the starts
             flat = flat.index(rows)
-        with autocast(device, cpu=cfg.cpu_bf16, enabled=cfg.amp):
+        with autocast(device, cpu=cfg.performance.cpu_bf16, enabled=cfg.performance.amp):
             actor_loss, critic_loss, metrics = self.losses(world_model, flat)
         actor_params = list(self.actor.parameters())
         critic_params = list(self.critic.parameters())

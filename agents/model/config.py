@@ -56,11 +56,39 @@ DECODER_INITS = ("fresh", "pretrained")
 
 
 @dataclass
+class FinetunePerformance:
+    """How a fine-tuning run computes, not what: switches of speed and memory that keep every
+    loss the same function (bf16 changes its rounding only). The section ``performance`` of
+    :class:`FinetuneConfig`, set as ``performance.amp=false`` or, as in configs of earlier
+    versions, ``amp=false``."""
+
+    amp: bool = True  # bf16 autocast on CUDA (and on CPU where cpu_bf16 says)
+    # bf16 autocast of imagination + actor-critic on CPUs with native bf16 (AMX / AVX512-BF16;
+    # ignored elsewhere).
+    cpu_bf16: bool = True
+    # bf16 autocast of the world-model losses too on such CPUs (float32 weights, attention in
+    # float32; docs/speed.md has its speed and learning checks).
+    cpu_bf16_world_model: bool = True
+    fused_adam: bool = True  # PyTorch's fused Adam kernel where available (same update rule)
+    # On CPU, keep freed memory for reuse (glibc: no mmap for large blocks, no heap trimming;
+    # drp_models.runtime.allocator): the update's temporaries are not page-faulted in anew.
+    keep_freed_memory: bool = True
+    # The networks' ELUs computed in place: one activation kept for backward instead of two,
+    # the same function (drp_models.runtime.inplace; docs/speed.md).
+    inplace_activations: bool = True
+    memory_check: bool = True  # refuse a run whose update cannot fit (agents/run/memory.py)
+
+    def __post_init__(self) -> None:
+        check_fields(self)  # every field's type and range (drp_envs.config_fields)
+
+
+@dataclass
 class FinetuneConfig:
     """Everything the fine-tuning run needs besides the environment and the pre-trained model.
 
     Field groups: Table 5 (fine-tuning with MBRL), IPV facts, slow fine-tuning of the pre-trained
-    stack (Eq. 7, 8), ASDM / adapter / context sizes, intrinsic bonus, run bookkeeping.
+    stack (Eq. 7, 8), ASDM / adapter / context sizes, intrinsic bonus, run bookkeeping, update
+    cost; how the run computes is the section ``performance`` (:class:`FinetunePerformance`).
     """
 
     # "metaworld" | "dmcr" (set by for_env from the env id)
@@ -154,21 +182,9 @@ class FinetuneConfig:
     # override the training env's episode length (None: the env's)
     episode_steps: PositiveInt | None = None
     eval_episode_steps: PositiveInt | None = None  # override the evaluation episode length
-    amp: bool = True  # bf16 autocast on CUDA (and on CPU where cpu_bf16 says)
-    # bf16 autocast of imagination + actor-critic on CPUs with native bf16 (AMX / AVX512-BF16;
-    # ignored elsewhere).
-    cpu_bf16: bool = True
-    # bf16 autocast of the world-model losses too on such CPUs (float32 weights, attention in
-    # float32; docs/speed.md has its speed and learning checks).
-    cpu_bf16_world_model: bool = True
-    fused_adam: bool = True  # PyTorch's fused Adam kernel where available (same update rule)
-    # On CPU, keep freed memory for reuse (glibc: no mmap for large blocks, no heap trimming;
-    # drp_models.runtime.allocator): the update's temporaries are not page-faulted in anew.
-    keep_freed_memory: bool = True
-    # The networks' ELUs computed in place: one activation kept for backward instead of two,
-    # the same function (drp_models.runtime.inplace; docs/speed.md).
-    inplace_activations: bool = True
-    memory_check: bool = True  # refuse a run whose update cannot fit (agents/run/memory.py)
+
+    # --- how the run computes (speed and memory, not the method): section ``performance`` ---
+    performance: FinetunePerformance = field(default_factory=lambda: FinetunePerformance())
 
     # --- update cost (docs/costs.md) ------------------------------------------------------------
     # Fraction of each sequence's frames whose image term (Eq. 8 and 9) is decoded; the rest
@@ -208,7 +224,7 @@ class FinetuneConfig:
             raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")
         benchmark = benchmark_of(env_id)
         values: dict[str, Any] = {"benchmark": benchmark, **BENCHMARK_DEFAULTS[benchmark],
-                                  **_PRESET_FIELDS[preset], **overrides}
+                                  **_PRESET_FIELDS[preset], **canonical_names(overrides)}
         return override(cls(), values, where="")
 
     def to_dict(self) -> dict[str, Any]:
@@ -218,16 +234,30 @@ class FinetuneConfig:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> FinetuneConfig:
         """Inverse of :meth:`to_dict` (unknown keys raise ``ValueError``); reads the configs of
-        runs saved before the ``rssm`` section too, whose RSSM fields were top-level."""
+        runs saved before the ``rssm`` and ``performance`` sections too, whose fields were
+        top-level."""
         values = dict(values)
-        rssm = dict(values.pop("rssm", None) or {})
-        rssm.update({key: values.pop(key) for key in LEGACY_RSSM_FIELDS if key in values})
-        return override(cls(), {**values, **{f"rssm.{k}": v for k, v in rssm.items()}},
-                        where="")
+        sections = {}
+        for name, legacy in (("rssm", LEGACY_RSSM_FIELDS),
+                             ("performance", LEGACY_PERFORMANCE_FIELDS)):
+            part = dict(values.pop(name, None) or {})
+            part.update({key: values.pop(key) for key in legacy if key in values})
+            sections.update({f"{name}.{k}": v for k, v in part.items()})
+        return override(cls(), {**values, **sections}, where="")
 
 
 # Fields of the ASDM's RSSM that configs of earlier versions held at the top level.
 LEGACY_RSSM_FIELDS = ("deter", "hidden", "stoch", "classes", "kl_balance", "free_nats")
+# The fields of FinetunePerformance, which earlier versions held at the top level: assignments
+# may still name them so (``--set amp=false``).
+LEGACY_PERFORMANCE_FIELDS = tuple(f.name for f in dataclasses.fields(FinetunePerformance))
+
+
+def canonical_names(assignments: dict[str, Any]) -> dict[str, Any]:
+    """``assignments`` with the top-level names of earlier versions' performance switches
+    (``amp``) as the section's (``performance.amp``)."""
+    return {(f"performance.{key}" if key in LEGACY_PERFORMANCE_FIELDS else key): value
+            for key, value in assignments.items()}
 
 
 # Values of Table 5 / IPV that differ between the two benchmarks.
@@ -283,5 +313,4 @@ def benchmark_of(env_id: str) -> str:
 
 
 __all__ = ["BENCHMARKS", "PRESETS", "SMALL_PRESET", "TINY_PRESET", "BENCHMARK_DEFAULTS",
-           "FinetuneConfig",
-           "benchmark_of"]
+           "FinetuneConfig", "FinetunePerformance", "benchmark_of", "canonical_names"]

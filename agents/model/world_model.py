@@ -27,8 +27,8 @@ Choices (documented deviations / details the paper leaves open):
   (``scratch``) have no bonus.
 - Each part has its own Adam (eps 1e-5) and its own gradient-norm clip (100); one backward pass of
   L_MAE^ft + L_dyn^ft + L_action, then every optimizer steps (their parameters are disjoint).
-- AMP: bf16 autocast on CUDA; on CPU with ``cpu_bf16_world_model`` where the CPU has native
-  bf16 (drp_models.runtime.device.autocast).
+- AMP: bf16 autocast on CUDA; on CPU with ``performance.cpu_bf16_world_model`` where the CPU
+  has native bf16 (drp_models.runtime.device.autocast).
 """
 
 from __future__ import annotations
@@ -213,7 +213,7 @@ class WorldModel(nn.Module):
         cfg, v = self.config, self.variant
 
         def make(params, lr: float) -> torch.optim.Optimizer:
-            return adam(params, lr, cfg.adam_eps, cfg.fused_adam)
+            return adam(params, lr, cfg.adam_eps, cfg.performance.fused_adam)
 
         opts = {"asdm": make(self.asdm_parameters(), cfg.model_lr)}
         if self.pretrained is not None:
@@ -319,7 +319,8 @@ class WorldModel(nn.Module):
         losses: dict[str, Tensor] = {}
         b, t = pixels.shape[:2]
         decode = sample_frames(b, t, cfg.decode_fraction, self.generator, self.device)
-        with autocast(self.device, cpu=cfg.cpu_bf16_world_model, enabled=cfg.amp):
+        speed = cfg.performance
+        with autocast(self.device, cpu=speed.cpu_bf16_world_model, enabled=speed.amp):
             z_feat = image_embed = None
             if self.pretrained is not None:
                 if self.variant.uses_dae:

@@ -98,7 +98,7 @@ class Finetuner:
         self.seed, self.num_envs = int(seed), int(num_envs)
         self.logdir = Path(logdir) if logdir is not None else None
         self.device = torch.device(device) if device is not None else default_device()
-        if config.keep_freed_memory:
+        if config.performance.keep_freed_memory:
             keep_freed_memory(self.device)
         self.pretrained_source = pretrained_source
         # the env extracts the tokens the DAE was trained on
@@ -129,7 +129,7 @@ class Finetuner:
         self.behavior = ActorCritic(self.world_model.rssm.feature_dim, self.action_dim,
                                     config).to(self.device)
         for module in (self.world_model, self.behavior):
-            inplace_activations(module, config.inplace_activations)
+            inplace_activations(module, config.performance.inplace_activations)
         self.replay = ReplayBuffer(config.replay_capacity, space, self.action_dim,
                                    seq_len=config.seq_len, seed=self.seed, num_envs=self.num_envs,
                                    context=self.world_model.context)
@@ -145,7 +145,7 @@ class Finetuner:
         self._without_replay = False  # loaded with with_replay=False: never save or train
         self._run_lock: RunLock | None = None  # from_env / load take it; else the first write
         self.resume_changes: list[dict[str, Any]] = []  # settings changed on resume
-        if config.memory_check:  # measured on one sequence, before any env step
+        if config.performance.memory_check:  # measured on one sequence, before any env step
             self.memory_estimate = check_update_memory(self.world_model, self.behavior, space)
 
     @classmethod

@@ -21,7 +21,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Protocol
 
-from agents.model.config import FinetuneConfig
+from agents.model.config import FinetuneConfig, canonical_names
 from agents.model.variants import Variant, get_variant
 from agents.run.replay import ReplayBuffer
 from drp_models.overrides import flatten, override
@@ -200,7 +200,7 @@ def resume_changes(
             and not _same_pretrained(run.pretrained_source, pretrained)):
         given = getattr(pretrained, "source", pretrained)
         problems.append(f"pretrained: run {run.pretrained_source}, given {given}")
-    overrides = dict(overrides or {})
+    overrides = canonical_names(dict(overrides or {}))  # performance.amp for amp
     stored = flatten(run.config.to_dict())  # dotted keys, as overrides name them
     if preset is not None:
         given = flatten(FinetuneConfig.for_env(run.env_id, preset, **overrides).to_dict())
