@@ -85,7 +85,7 @@ def worker(args: argparse.Namespace) -> dict:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    from agents.run.finetuner import Finetuner
+    from agents import Finetuner  # the same name in older trees (--baseline-ref)
     from drp_models.config import get_preset
     from drp_models.model import DRPModel
     from drp_models.pretrained import save_pretrained
