@@ -201,7 +201,7 @@ def test_preview_of_a_non_drp_env_or_into_a_file_is_one_line_exit_2(tmp_path, ca
     assert not (tmp_path / "p").exists()
     (tmp_path / "file").write_text("x")
     assert cli_main(["preview", "--env", "DRP/Reach-v0", "--out", str(tmp_path / "file")]) == 2
-    assert "existing file" in capsys.readouterr().err
+    assert "file, not a folder" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
