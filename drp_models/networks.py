@@ -188,12 +188,27 @@ class ConvDecoder(nn.Module):
             nn.ConvTranspose2d(d, cfg.channels, kernel_size=6, stride=2),
         )
 
-    def forward(self, feat: Tensor) -> Tensor:
-        """``feat`` [..., feature_dim] -> mean image [..., H, W, C]."""
+    def _check(self, feat: Tensor) -> None:
         if feat.shape[-1] != self.feature_dim:
             raise ValueError(
                 f"ConvDecoder expects [..., {self.feature_dim}], got {tuple(feat.shape)}"
             )
+
+    def reference(self, feat: Tensor) -> Tensor:
+        """The decoder as the paper's stack states it: the Linear, then the transposed convs
+        on its output as a 1 x 1 map. The same function as :meth:`forward`, which computes it
+        in the forms that run faster (tests/test_fast_paths.py holds them to this one)."""
+        self._check(feat)
+        x = self.linear(feat.reshape(-1, self.feature_dim))
+        x = self.net(x.reshape(x.shape[0], -1, 1, 1)).permute(0, 2, 3, 1)
+        s, c = self.cfg.image_size, self.cfg.channels
+        return x.reshape(*feat.shape[:-1], s, s, c)
+
+    def forward(self, feat: Tensor) -> Tensor:
+        """``feat`` [..., feature_dim] -> mean image [..., H, W, C]: :meth:`reference` with
+        the first transposed conv as a matrix product, channels-last maps and, under CPU bf16,
+        the second layer in float32 and the last by phases."""
+        self._check(feat)
         lead = feat.shape[:-1]
         x = self.linear(feat.reshape(-1, self.feature_dim))
         # The first transposed conv reads a 1 x 1 map: it is a matrix product with its weight

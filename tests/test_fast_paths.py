@@ -33,8 +33,9 @@ def test_conv_decoder_first_layer_as_a_matrix_product():
     dec = ConvDecoder(40, ImageConfig(cnn_depth=4))
     feat = torch.randn(3, 5, 40)
     plain = dec.net(dec.linear(feat.reshape(15, 40)).reshape(15, 128, 1, 1))
-    torch.testing.assert_close(dec(feat), plain.permute(0, 2, 3, 1).reshape(3, 5, 64, 64, 3),
-                               atol=1e-5, rtol=0)
+    reference = dec.reference(feat)
+    torch.testing.assert_close(reference, plain.permute(0, 2, 3, 1).reshape(3, 5, 64, 64, 3))
+    torch.testing.assert_close(dec(feat), reference, atol=1e-5, rtol=0)
 
 
 def test_conv_decoder_under_cpu_bf16_autocast_follows_its_float32_function():
@@ -51,7 +52,7 @@ def test_conv_decoder_under_cpu_bf16_autocast_follows_its_float32_function():
     def run(bf16):
         dec.zero_grad()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = dec(feat)
+            out = dec(feat) if bf16 else dec.reference(feat)  # against the plain stack
         out.float().backward(grad)
         return out.float(), dec.net[2].weight.grad.clone(), dec.linear.weight.grad.clone()
 
