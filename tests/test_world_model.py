@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from agents.adapter import Adapter, MLPProjection
-from agents.config import FinetuneConfig
-from agents.variants import get_variant
-from agents.world_model import WorldModel
+from agents.model.adapter import Adapter, MLPProjection
+from agents.model.config import FinetuneConfig
+from agents.model.variants import get_variant
+from agents.model.world_model import WorldModel
 from drp_models.config import ImageConfig, get_preset
 from drp_models.context import ContextDecoder, ContextEncoder
 from drp_models.model import DRPModel
@@ -153,7 +153,7 @@ def test_online_filter_reproduces_the_training_posterior(drp_world_model, monkey
 
     monkeypatch.setattr(RSSM, "_sample", mode)
     wm = drp_world_model
-    monkeypatch.setattr(wm.config, "amp", False)
+    monkeypatch.setattr(wm.config.performance, "amp", False)
     raw = make_batch(b=2, t=5, seed=4)
     raw["is_first"][1, 3] = True  # an episode boundary inside the second sequence
     batch = wm.to_torch(raw)

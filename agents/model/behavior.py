@@ -24,7 +24,6 @@ Details:
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import math
 
@@ -33,7 +32,7 @@ from torch import Tensor, nn
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 from torch.nn import functional as F
 
-from agents.config import FinetuneConfig
+from agents.model.config import FinetuneConfig
 from drp_models.latent_dynamics import sample_rows
 from drp_models.networks import MLP
 from drp_models.optim import adam
@@ -93,8 +92,8 @@ class ReturnNormalizer(nn.Module):
         return torch.clamp(self.high - self.low, min=self.limit)
 
 
-class Actor(nn.Module):
-    """pi_psi(a | s): tanh-squashed diagonal Normal over [-1, 1]^A."""
+class ActorNetwork(nn.Module):
+    """The actor network pi_psi(a | s): a tanh-squashed diagonal Normal over [-1, 1]^A."""
 
     def __init__(self, feature_dim: int, action_dim: int, units: int, layers: int,
                  init_std: float = 1.0, min_std: float = 0.1) -> None:
@@ -129,16 +128,17 @@ class ActorCritic(nn.Module):
     def __init__(self, feature_dim: int, action_dim: int, config: FinetuneConfig) -> None:
         super().__init__()
         self.config = config
-        self.actor = Actor(feature_dim, action_dim, config.actor_units, config.actor_layers,
-                           config.actor_init_std, config.actor_min_std)
+        self.actor = ActorNetwork(feature_dim, action_dim, config.actor_units,
+                                  config.actor_layers, config.actor_init_std,
+                                  config.actor_min_std)
         self.critic = MLP(feature_dim, 1, config.critic_units, config.critic_layers)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.return_norm = ReturnNormalizer(config.return_norm_decay, config.return_norm_low,
                                             config.return_norm_high, config.return_norm_limit)
         self.actor_opt = adam(self.actor.parameters(), config.actor_lr, config.adam_eps,
-                              config.fused_adam)
+                              config.performance.fused_adam)
         self.critic_opt = adam(self.critic.parameters(), config.critic_lr, config.adam_eps,
-                               config.fused_adam)
+                               config.performance.fused_adam)
         self.updates = 0
 
     def imagine(self, world_model: nn.Module, start: RSSMState, horizon: int
@@ -185,14 +185,15 @@ class ActorCritic(nn.Module):
         """Imagine from the posterior ``start`` [B, T] (flattened; ``imagine_fraction`` of its
         states, drawn at random, when that is below 1) and update critic and actor.
 
-        Under bf16 autocast on CUDA (``amp``) and on CPUs with native bf16 (``cpu_bf16``)."""
+        Under bf16 autocast on CUDA (``performance.amp``) and on CPUs with native bf16
+        (``performance.cpu_bf16``)."""
         cfg = self.config
         flat = start.detach().reshape_lead(-1)
         device = flat.deter.device
         rows = sample_rows(flat.deter.shape[0], cfg.imagine_fraction, None, device)
         if rows is not None:  # imagination from a random subset of the starts
             flat = flat.index(rows)
-        with autocast(device, cpu=cfg.cpu_bf16) if cfg.amp else contextlib.nullcontext():
+        with autocast(device, cpu=cfg.performance.cpu_bf16, enabled=cfg.performance.amp):
             actor_loss, critic_loss, metrics = self.losses(world_model, flat)
         actor_params = list(self.actor.parameters())
         critic_params = list(self.critic.parameters())
