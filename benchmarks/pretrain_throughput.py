@@ -93,26 +93,32 @@ def worker(args: argparse.Namespace) -> dict:
         from drp_models.pretrain import PretrainConfig
 
     cfg = PretrainConfig()  # this tree's defaults (+ --set, read by the fields' types)
+    section = getattr(cfg, "performance", None)  # older trees hold its switches at the top
     if args.set:
         from drp_models.overrides import override, parse_assignments
 
-        cfg = override(cfg, parse_assignments(args.set))
+        assignments = parse_assignments(args.set)
+        if section is not None:  # --set amp=false names the section's field in this tree
+            assignments = {(f"performance.{k}" if hasattr(section, k) else k): v
+                           for k, v in assignments.items()}
+        cfg = override(cfg, assignments)
+    speed = getattr(cfg, "performance", cfg)
     device = torch.device(args.device) if args.device else default_device()
-    if getattr(cfg, "keep_freed_memory", False):  # as drp pretrain does
+    if getattr(speed, "keep_freed_memory", False):  # as drp pretrain does
         from drp_models.runtime.allocator import keep_freed_memory
 
         keep_freed_memory(device)
     torch.manual_seed(0)
     model_cfg = get_preset(args.preset)
     model = DRPModel(model_cfg).to(device).train()
-    if hasattr(cfg, "inplace_activations"):  # as drp pretrain does
+    if hasattr(speed, "inplace_activations"):  # as drp pretrain does
         from drp_models.runtime.inplace import inplace_activations
 
-        inplace_activations(model, cfg.inplace_activations)
+        inplace_activations(model, speed.inplace_activations)
     try:  # the optimizer `drp pretrain` builds in this tree
         from drp_models.optim import adam
 
-        optimizer = adam(model.parameters(), cfg.lr, cfg.adam_eps, cfg.fused_adam)
+        optimizer = adam(model.parameters(), cfg.lr, cfg.adam_eps, speed.fused_adam)
     except ImportError:
         optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
     extra = {"decode_fraction": cfg.decode_fraction} if hasattr(cfg, "decode_fraction") else {}
@@ -121,7 +127,7 @@ def worker(args: argparse.Namespace) -> dict:
     if hasattr(cfg, "autocast"):  # this tree's precision (amp, cpu_bf16)
         amp = cfg.autocast(device)
     else:
-        amp = autocast(device) if cfg.amp else contextlib.nullcontext()
+        amp = autocast(device) if speed.amp else contextlib.nullcontext()
     stages = STAGES[args.stage]
 
     def update() -> None:

@@ -218,7 +218,7 @@ class _PretrainRun:
         self.cfg, self.logdir = cfg, logdir
         self.ctx = ctx = init_distributed()
         self.device = device = pick_device(cfg.device, ctx)
-        if cfg.keep_freed_memory:
+        if cfg.performance.keep_freed_memory:
             keep_freed_memory(device)
         if cfg.batch_size % ctx.world_size:
             raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the "
@@ -229,8 +229,9 @@ class _PretrainRun:
         random.seed(cfg.seed + ctx.rank)
         # Line 1: initialize DAE (zeta), latent dynamics model (theta), image encoder, decoder.
         self.model = DRPModel(self.model_cfg).to(device)
-        inplace_activations(self.model, cfg.inplace_activations)
-        self.optimizer = adam(self.model.parameters(), cfg.lr, cfg.adam_eps, cfg.fused_adam)
+        inplace_activations(self.model, cfg.performance.inplace_activations)
+        self.optimizer = adam(self.model.parameters(), cfg.lr, cfg.adam_eps,
+                              cfg.performance.fused_adam)
         self.masking = torch.Generator(device=device)  # draws the MAE masks (Eq. 5)
         self.masking.manual_seed(cfg.seed * 1000 + ctx.rank)
         # Line 2: load the unlabeled video dataset D.

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from drp_models.config import ABLATIONS, apply_ablation, get_preset, preset_names
 from drp_models.overrides import add_field_options, field_values, override, parse_assignments
 from drp_models.pretrain import pretrain
-from drp_models.pretrain_config import SCHEDULES, PretrainConfig
+from drp_models.pretrain_config import SCHEDULES, PretrainConfig, PretrainPerformance
 from drp_models.runtime.command_errors import (
     CommandParser,
     one_line_warnings,
@@ -31,7 +31,9 @@ def config_from_args(args: argparse.Namespace) -> PretrainConfig:
     for name in args.ablation or []:
         model = apply_ablation(model, name)
     model = override(model, parse_assignments(args.set or []))
-    return PretrainConfig(**field_values(args, PretrainConfig, skip=("model",)), model=model)
+    return PretrainConfig(**field_values(args, PretrainConfig, skip=("model",)), model=model,
+                          performance=PretrainPerformance(**field_values(args,
+                                                                         PretrainPerformance)))
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -59,6 +61,8 @@ def _run(args: argparse.Namespace) -> int:
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
     add_field_options(parser, PretrainConfig, skip=("model",), required=("data",),
                       choices={"preset": preset_names(), "schedule": SCHEDULES})
+    add_field_options(parser.add_argument_group("how the run computes (section performance)"),
+                      PretrainPerformance)
     parser.add_argument("--logdir", required=True, help="run folder (re-use it to resume)")
     parser.add_argument("--quiet", dest="progress", action="store_false",
                         help="no progress bar (--no-progress)")

@@ -12,10 +12,10 @@ from drp_envs.atomic import AtomicConfig
 from drp_envs.config_fields import PositiveInt, field_specs, undeclared_fields
 from drp_models.config import DAEConfig, ImageConfig, ModelConfig, RSSMConfig
 from drp_models.overrides import override
-from drp_models.pretrain_config import PretrainConfig
+from drp_models.pretrain_config import PretrainConfig, PretrainPerformance
 
-CONFIGS = (FinetuneConfig, FinetunePerformance, PretrainConfig, ModelConfig, DAEConfig,
-           RSSMConfig, ImageConfig, AtomicConfig)
+CONFIGS = (FinetuneConfig, FinetunePerformance, PretrainConfig, PretrainPerformance, ModelConfig,
+           DAEConfig, RSSMConfig, ImageConfig, AtomicConfig)
 
 
 def test_every_field_of_every_config_declares_its_type_and_range():
@@ -96,7 +96,8 @@ def test_finetune_for_env_checks_every_field(name):
 
 
 SECTIONS = [(FinetuneConfig, "rssm", RSSMConfig),
-            (FinetuneConfig, "performance", FinetunePerformance), (ModelConfig, "dae", DAEConfig),
+            (FinetuneConfig, "performance", FinetunePerformance),
+            (PretrainConfig, "performance", PretrainPerformance), (ModelConfig, "dae", DAEConfig),
             (ModelConfig, "rssm", RSSMConfig), (ModelConfig, "image", ImageConfig)]
 
 

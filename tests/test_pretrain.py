@@ -19,7 +19,7 @@ from drp_models.data.extract import extract_corpus
 from drp_models.data.video_io import write_video
 from drp_models.pretrain import pretrain
 from drp_models.pretrain_cli import add_command, config_from_args, main
-from drp_models.pretrain_config import PretrainConfig, stages_at
+from drp_models.pretrain_config import PretrainConfig, PretrainPerformance, stages_at
 from drp_models.pretrained import load_pretrained
 from drp_models.runtime.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
 from drp_models.runtime.device import cpu_bf16_supported
@@ -178,7 +178,8 @@ def test_two_process_ddp_run_keeps_parameters_in_sync(corpus, tmp_path):
 @pytest.mark.parametrize("cpu_bf16", [False, True], ids=["float32", "cpu-bf16"])
 def test_both_losses_fall_on_a_tiny_corpus(corpus, tmp_path, cpu_bf16):
     _, cache = corpus
-    pretrain(run_config(cache, steps=40, lr=2e-3, save_every=40, cpu_bf16=cpu_bf16),
+    pretrain(run_config(cache, steps=40, lr=2e-3, save_every=40,
+                        performance=PretrainPerformance(cpu_bf16=cpu_bf16)),
              tmp_path / "r")
     entries = read_metrics(tmp_path / "r")
     # -ln p(o|z) of a unit-variance Gaussian has the floor 0.5 ln(2 pi) per pixel value
@@ -193,7 +194,8 @@ def test_the_losses_autocast_as_amp_and_cpu_bf16_say():
     native = cpu_bf16_supported()
     for amp, cpu_bf16, expected in [(True, False, False), (False, True, False),
                                     (True, True, native)]:
-        with PretrainConfig(amp=amp, cpu_bf16=cpu_bf16).autocast(cpu):
+        speed = PretrainPerformance(amp=amp, cpu_bf16=cpu_bf16)
+        with PretrainConfig(performance=speed).autocast(cpu):
             assert torch.is_autocast_enabled("cpu") == expected, (amp, cpu_bf16)
             y = torch.nn.functional.linear(torch.ones(2, 3), torch.ones(4, 3))
             assert y.dtype == (torch.bfloat16 if expected else torch.float32)
@@ -251,3 +253,34 @@ def test_model_card_names_what_differs_from_the_preset():
     ipv = apply_ablation(apply_ablation(get_preset("small"), "action-free"), "context")
     card = model_card(PretrainConfig(preset="small", data="d", model=ipv), 10, {})
     assert "action_source: 'mat' -> 'none'" in card and "context: False -> True" in card
+
+
+def test_the_speed_switches_are_the_section_performance_on_the_command_line_too():
+    import argparse
+
+    from drp_models.pretrain_cli import add_command, config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_command(parser.add_subparsers())
+    args = parser.parse_args(["pretrain", "--data", "d", "--logdir", "r", "--no-amp",
+                              "--no-inplace-activations", "--steps", "7"])
+    cfg = config_from_args(args)
+    assert cfg.steps == 7
+    assert cfg.performance == PretrainPerformance(amp=False, inplace_activations=False)
+    assert "amp" not in cfg.to_dict() and cfg.to_dict()["performance"]["amp"] is False
+
+
+def test_a_config_of_an_earlier_version_reads_its_top_level_switches_into_the_section():
+    from drp_models.pretrain_config import resume_changes
+
+    cfg = PretrainConfig(data="d", performance=PretrainPerformance(cpu_bf16=False))
+    legacy = {k: v for k, v in cfg.to_dict().items() if k != "performance"}
+    legacy.update(cfg.to_dict()["performance"])  # the switches at the top, as runs saved them
+    assert PretrainConfig.from_dict(legacy).to_dict() == cfg.to_dict()
+    resumed = PretrainConfig(data="d", steps=9)  # cpu_bf16 back on, more steps
+    assert resume_changes(legacy, resumed, Path("r")) == {
+        "performance.cpu_bf16": (False, True), "steps": (600_000, 9)}
+    with pytest.raises(ValueError, match=r"performance\.fused_adam: run False, given True"):
+        resume_changes({**legacy, "fused_adam": False}, resumed, Path("r"))
+    with pytest.raises(ValueError, match=r"unknown keys \['performance\.nope'\]"):
+        PretrainConfig.from_dict({**cfg.to_dict(), "performance": {"nope": 1}})

@@ -3,8 +3,8 @@
 bf16 autocast (float32 weights, bf16 compute where autocast allows it) is the default on CUDA.
 On CPU it pays only for large matrix products on a CPU with native bf16 (AMX or AVX512-BF16):
 :func:`cpu_bf16_supported` says whether this one has it, and callers enable it for the parts
-where it pays (``FinetuneConfig.cpu_bf16``, ``FinetuneConfig.cpu_bf16_world_model``,
-``PretrainConfig.cpu_bf16``).
+where it pays (``FinetuneConfig.performance.cpu_bf16``, ``.cpu_bf16_world_model``,
+``PretrainConfig.performance.cpu_bf16``).
 
 :func:`parse_device` checks the ``--device`` a user gives before anything is built: one-line
 errors for a name torch does not know and for a CUDA device on a machine without CUDA (or
