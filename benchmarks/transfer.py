@@ -541,8 +541,10 @@ def build_control(out: Path, videos_per_source: int = 16, frames: int = 60, seed
     from drp_models.data.sim_videos import render_corpus
 
     corpus, cache, run = out / "corpus", out / "cache", out / "pretrain"
+    # every target body is trained on: the split holds out 10% of the episodes only
     render_corpus(corpus, videos_per_source=videos_per_source, frames=frames, seed=seed,
-                  sources=control_sources(), progress=progress, allow_targets=True)
+                  sources=control_sources(), progress=progress, allow_targets=True,
+                  held_out_bodies=0)
     drp = [sys.executable, "-m", "agents.cli"]
     quiet = [] if progress else ["--quiet"]
     subprocess.run([*drp, "extract", "--data", str(corpus), "--out", str(cache), *quiet],

@@ -44,6 +44,7 @@ from drp_models.pretrain_config import (
     stages_at,
 )
 from drp_models.pretrain_report import model_card, plot_losses
+from drp_models.pretrain_validation import validation_losses, validation_windows
 from drp_models.pretrained import config_differences, save_pretrained
 from drp_models.runtime.allocator import keep_freed_memory
 from drp_models.runtime.checkpoint import (
@@ -83,10 +84,12 @@ def _check_data_fits_model(atomic: Any, model_cfg: ModelConfig, where: Path) -> 
 
 
 def _open_sampler(cfg: PretrainConfig, model_cfg: ModelConfig, logdir: Path, ctx: Distributed):
-    """Line 2 of Algorithm 1: the unlabeled video dataset D, as a clip sampler over its cache."""
+    """Line 2 of Algorithm 1: the unlabeled video dataset D, as a clip sampler over its cache
+    (over the training part of the cache's ``split.json`` where it has one), and that split."""
     from drp_models.data.extract import extract_corpus
     from drp_models.data.sampler import ClipSampler
     from drp_models.data.shards import is_cache
+    from drp_models.data.split import SPLIT_FILE, read_split
 
     data = Path(cfg.data).expanduser()  # there and readable: check_paths
     if is_cache(data):
@@ -97,10 +100,12 @@ def _open_sampler(cfg: PretrainConfig, model_cfg: ModelConfig, logdir: Path, ctx
             extract_corpus(data, cache, config=TokenSpec.from_model(model_cfg).atomic_config(),
                            min_frames=cfg.seq_len, seed=cfg.seed, progress=cfg.progress)
         barrier(ctx)
+    split = read_split(cache) if (cache / SPLIT_FILE).is_file() else None
     sampler = ClipSampler(cache, seq_len=cfg.seq_len, seed=cfg.seed, rank=ctx.rank,
-                          world_size=ctx.world_size)
+                          world_size=ctx.world_size,
+                          videos=split.train if split is not None else None)
     _check_data_fits_model(sampler.config, model_cfg, cache)
-    return sampler
+    return sampler, split
 
 
 class _Losses(torch.nn.Module):
@@ -235,7 +240,10 @@ class _PretrainRun:
         self.masking = torch.Generator(device=device)  # draws the MAE masks (Eq. 5)
         self.masking.manual_seed(cfg.seed * 1000 + ctx.rank)
         # Line 2: load the unlabeled video dataset D.
-        self.sampler = _open_sampler(cfg, self.model_cfg, logdir, ctx)
+        self.sampler, split = _open_sampler(cfg, self.model_cfg, logdir, ctx)
+        self.validation = (validation_windows(self.sampler, split, cfg.validate_clips, cfg.seed)
+                           if split is not None and cfg.validate_every else None)
+        self.last_validation: dict[str, float] = {}
         self.step = 0
         self.resume_log: list[dict[str, Any]] = []
 
@@ -313,6 +321,8 @@ class _PretrainRun:
         sums: dict[str, list[float]] = {}  # metric -> [sum, count] since the last log entry
         count, tick = 0, time.perf_counter()
         model.train()
+        if self.step == 0:
+            self.validate()  # the start of the validation curves
         while self.step < cfg.steps and not stop_agreed(ctx, device):  # Line 3: every iteration
             # Line 4: randomly sample videos o_{1:T} ~ D (pixels + their atomic actions).
             batch = _to_device(self.sampler.sample(local_batch), device)
@@ -344,10 +354,23 @@ class _PretrainRun:
                 self.logger.log(step, {f"pretrain/{k}": v for k, v in means.items()})
                 bar.set_postfix(loss=f"{means['loss']:.3f}", refresh=False)
                 sums, count, tick = {}, 0, now
+            if cfg.validate_every and (step % cfg.validate_every == 0 or step == cfg.steps):
+                self.validate()
             if step % cfg.save_every == 0 or step == cfg.steps:
                 self.save(step)
             bar.update(1)
         bar.close()
+
+    def validate(self) -> None:
+        """Both losses on the fixed held-out windows (rank 0; drp_models.pretrain_validation),
+        logged at the current step as ``validation/<part>/<metric>``."""
+        if self.validation is None or self.validation.empty or self.ctx.rank != 0:
+            return
+        cfg = self.cfg
+        self.last_validation = validation_losses(
+            self.model, self.sampler, self.validation, cfg.batch_size, cfg.seed, self.device,
+            lambda: cfg.autocast(self.device))
+        self.logger.log(self.step, self.last_validation)
 
     def finish(self) -> Path:
         """The pre-trained weights in ``logdir/pretrained`` (with their model card and the loss
@@ -363,9 +386,11 @@ class _PretrainRun:
             return out
         if ctx.rank == 0:
             atomic = dataclasses.asdict(self.sampler.config)
+            taken = {"step": step, "why": "the last step of the run (steps)",
+                     "validation": self.last_validation}
             save_pretrained(self.model, out, extra={"atomic": atomic, "steps": step,
-                                                    "pretrain": cfg.to_dict()},
-                            model_card=model_card(cfg, step, atomic))
+                                                    "pretrain": cfg.to_dict(), "taken_at": taken},
+                            model_card=model_card(cfg, step, atomic, self.last_validation))
             plot_losses(self.logdir)
         self.logger.close()
         barrier(ctx)

@@ -44,8 +44,9 @@ from drp_models.runtime.device import autocast
 # logs and saves, where it runs); any other difference from the stored run is an error.
 # Of the section ``performance``, every field but fused_adam.
 APPLIED_ON_RESUME = ("steps", "log_every", "save_every", "keep_checkpoints", "progress",
-                     "device", "performance.amp", "performance.cpu_bf16",
-                     "performance.keep_freed_memory", "performance.inplace_activations")
+                     "device", "validate_every", "validate_clips", "performance.amp",
+                     "performance.cpu_bf16", "performance.keep_freed_memory",
+                     "performance.inplace_activations")
 SCHEDULES = ("sequential", "joint", "deconstruct")
 # decode_fraction when none is given: the small preset decodes a quarter of each clip's frames
 # for L_dyn's image term, as its fine-tuning does (docs/speed.md has the learning check); the
@@ -110,6 +111,11 @@ class PretrainConfig:
         log_every: steps between metrics.jsonl / TensorBoard entries (means over them).
         save_every: steps between checkpoints.
         keep_checkpoints: newest checkpoints kept on disk.
+        validate_every: steps between validation passes on the held-out split of the corpus
+            (its ``split.json``; drp_models.pretrain_validation), and at the first and the last
+            step; 0: never. A corpus without a split trains on every video, unvalidated.
+        validate_clips: windows of each part of the split (train, held-out episodes, held-out
+            sources) a validation pass computes both losses on.
         seed: seeds the weights, the masking and the clip sampler.
         device: default: cuda if available, else cpu.
         decode_fraction: fraction of each clip's frames whose image term of L_dyn (Eq. 6) is
@@ -134,6 +140,8 @@ class PretrainConfig:
     log_every: PositiveInt = 100
     save_every: PositiveInt = 5000
     keep_checkpoints: PositiveInt = 2
+    validate_every: NonNegativeInt = 500
+    validate_clips: PositiveInt = 32
     seed: NonNegativeInt = 0
     device: Text | None = None
     decode_fraction: PositiveUnitFloat | None = None

@@ -1,6 +1,7 @@
 """Pre-training (Algorithm 1): run folder, resume (extension and a real SIGKILL), DDP, CLI."""
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -284,3 +285,79 @@ def test_a_config_of_an_earlier_version_reads_its_top_level_switches_into_the_se
         resume_changes({**legacy, "fused_adam": False}, resumed, Path("r"))
     with pytest.raises(ValueError, match=r"unknown keys \['performance\.nope'\]"):
         PretrainConfig.from_dict({**cfg.to_dict(), "performance": {"nope": 1}})
+
+
+def _split_cache(cache: Path, folder: Path) -> Path:
+    """A copy of the 4-video cache with a split.json: squares-0 and -1 trained on, -2 a held-out
+    episode, -3 a held-out source."""
+    import shutil
+
+    from drp_models.data.split import CorpusSplit, write_split
+
+    copy = folder / "cache"
+    shutil.copytree(cache, copy)
+    write_split(copy, CorpusSplit(seed=0, held_out_bodies=("b",), held_out_sources=("s",),
+                                  train=("squares-0", "squares-1"),
+                                  held_out_episodes=("squares-2",),
+                                  held_out_sources_videos=("squares-3",)))
+    return copy
+
+
+def test_a_split_corpus_trains_on_its_training_videos_and_validates_on_the_held_out(corpus,
+                                                                                  tmp_path):
+    from drp_models.data.sampler import ClipSampler
+    from drp_models.pretrain_validation import VALIDATION_METRICS, VALIDATION_PARTS
+    from drp_models.pretrained import read_pretrained
+
+    cache = _split_cache(corpus[1], tmp_path)
+    drawn = ClipSampler(cache, seq_len=8, videos=("squares-0", "squares-1"))
+    ids = {drawn.ids[int(v)] for v in drawn.sample(64)["video_index"]}
+    assert ids == {"squares-0", "squares-1"}
+    with pytest.raises(ValueError, match="none of the 1 videos to draw"):
+        ClipSampler(cache, seq_len=8, videos=("other",))
+
+    out = pretrain(run_config(cache, validate_every=3, validate_clips=4), tmp_path / "run")
+    entries = read_metrics(tmp_path / "run")
+    passes = [e for e in entries if any(k.startswith("validation/") for k in e)]
+    assert [e["step"] for e in passes] == [0, 3, 6]
+    for entry in passes:
+        assert {f"validation/{p}/{m}" for p in VALIDATION_PARTS for m in VALIDATION_METRICS} \
+            <= set(entry)
+        for part in VALIDATION_PARTS:
+            error = entry[f"validation/{part}/image_error"]
+            assert 0 < error < entry[f"validation/{part}/image_nll"]
+    taken = read_pretrained(out).extra["taken_at"]
+    assert taken["step"] == 6 and taken["validation"] == {
+        k: v for k, v in passes[-1].items() if k.startswith("validation/")}
+    card = (out / "model_card.md").read_text()
+    assert "## Validation at step 6" in card and "held out sources / train" in card
+
+    # the validation passes leave the run's random streams alone: the same training losses
+    plain = pretrain(run_config(cache, validate_every=0), tmp_path / "plain")
+    losses = [e["pretrain/loss"] for e in entries if "pretrain/loss" in e]
+    assert losses == [e["pretrain/loss"] for e in read_metrics(tmp_path / "plain")]
+    assert "taken_at" in read_pretrained(plain).extra
+    assert "Validation" not in (plain / "model_card.md").read_text()
+
+
+def test_validation_passes_see_the_same_windows_and_give_the_same_losses(corpus, tmp_path):
+    from drp_models.data.sampler import ClipSampler
+    from drp_models.data.split import read_split
+    from drp_models.model import DRPModel
+    from drp_models.pretrain_validation import validation_losses, validation_windows
+
+    cache = _split_cache(corpus[1], tmp_path)
+    sampler = ClipSampler(cache, seq_len=8)
+    windows = validation_windows(sampler, read_split(cache), clips=5, seed=3)
+    assert windows == validation_windows(sampler, read_split(cache), clips=5, seed=3)
+    assert {len(w) for w in windows.parts.values()} == {5}
+    held = {sampler.ids[v] for v, _ in windows.parts["held_out_sources"]}
+    assert held == {"squares-3"}
+    torch.manual_seed(0)
+    model = DRPModel(tiny_model()).train()
+    cpu = torch.device("cpu")
+    args = (model, sampler, windows, 2, 0, cpu, contextlib.nullcontext)
+    before = torch.random.get_rng_state()
+    first = validation_losses(*args)
+    assert torch.equal(torch.random.get_rng_state(), before) and model.training
+    assert validation_losses(*args) == first

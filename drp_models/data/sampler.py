@@ -17,6 +17,7 @@ are read. ``mmap=False`` loads every shard into memory (faster for small corpora
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from pathlib import Path
 
 import numpy as np
@@ -53,10 +54,12 @@ class ClipSampler:
         rank, world_size: this process's place in a distributed job; each rank draws from its
             own stream (seeded by ``(seed, rank)``), over all videos.
         mmap: memory-map the shards instead of loading them.
+        videos: draw only the videos of these ids (e.g. the training part of the corpus's
+            ``split.json``); every video stays readable by :meth:`window`. None: draw all.
 
     Raises:
-        ValueError: no shard in ``cache_dir``, shards of different splits mixed, or no video as
-            long as ``seq_len``.
+        ValueError: no shard in ``cache_dir``, shards of different splits mixed, no video as
+            long as ``seq_len``, or none of ``videos`` among them.
     """
 
     def __init__(
@@ -67,6 +70,7 @@ class ClipSampler:
         rank: int = 0,
         world_size: int = 1,
         mmap: bool = True,
+        videos: Collection[str] | None = None,
     ) -> None:
         if not isinstance(seq_len, int) or seq_len < 1:
             raise ValueError(f"seq_len must be an int >= 1, got {seq_len!r}")
@@ -111,6 +115,14 @@ class ClipSampler:
         self.ids: list[str] = ids
         self.labels: list[str | None] = labels
         self._index = np.array(index, dtype=np.int64)
+        wanted = None if videos is None else set(videos)
+        drawn = range(len(ids)) if wanted is None else [
+            i for i, video_id in enumerate(ids) if video_id in wanted]
+        if not drawn:
+            raise ValueError(f"none of the {len(videos or ())} videos to draw is among the "
+                             f"{len(ids)} videos of {self.cache_dir} with >= seq_len={seq_len} "
+                             "frames (a split.json of another corpus?)")
+        self._drawn = np.asarray(drawn, dtype=np.int64)
         self._rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(rank,)))
 
     def _check_shapes(self, paths: list[Path]) -> None:
@@ -120,8 +132,8 @@ class ClipSampler:
 
     @property
     def num_videos(self) -> int:
-        """Videos long enough to be drawn."""
-        return len(self.ids)
+        """Videos drawn: long enough, and among ``videos`` where it was given."""
+        return len(self._drawn)
 
     def state_dict(self) -> dict:
         """The sampling stream's state, for resuming a run where it stopped."""
@@ -162,7 +174,7 @@ class ClipSampler:
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
         t = self.seq_len
-        videos = self._rng.integers(self.num_videos, size=batch_size)
+        videos = self._drawn[self._rng.integers(self.num_videos, size=batch_size)]
         lengths = self._index[videos, 2]
         starts = self._rng.integers(lengths - t + 1)  # uniform in [0, length - T]
         parts: dict[str, list[np.ndarray]] = {k: [] for k in FRAME_KEYS}

@@ -46,7 +46,7 @@ from drp_envs.sim_corpus import (
     source_by_name,
     with_metaworld_stride,
 )
-from drp_models.data.split import Clip, make_split, write_split
+from drp_models.data.split import HELD_OUT_BODIES, Clip, make_split, write_split
 from drp_models.data.video_io import read_video, write_video
 from drp_models.runtime.atomic_write import (
     FileWriteError,
@@ -160,6 +160,7 @@ def render_corpus(
     progress: bool = True,
     workers: int = 1,
     allow_targets: bool = False,
+    held_out_bodies: int = HELD_OUT_BODIES,
 ) -> list[Path]:
     """Render the simulator pre-training corpus into ``out_dir``.
 
@@ -177,6 +178,8 @@ def render_corpus(
         allow_targets: render evaluation-target bodies too. Only for diagnostics such as the
             in-domain positive control of ``benchmarks/transfer.py``; a corpus made with it is
             never a DRP pre-training corpus.
+        held_out_bodies: whole bodies per simulator that ``split.json`` holds out of training
+            (:func:`drp_models.data.split.make_split`); 0 holds out episodes only.
 
     Returns:
         the video files of this call, in source order.
@@ -251,7 +254,7 @@ def render_corpus(
                        described[clip["source"]]["simulator"], clip["policy"])
         for video_id, clip in labels.items()
     }
-    write_split(out, make_split(clips, seed=seed))
+    write_split(out, make_split(clips, seed=seed, held_out_bodies=held_out_bodies))
     if progress:
         total = sum(clip["frames"] for clip in labels.values())
         rate = f": {seconds / rendered_frames * 1000:.1f} ms/frame" if todo else ""
