@@ -156,6 +156,11 @@ def extraction_folder(cfg: PretrainConfig, logdir: Path) -> Path:
     return Path(cfg.cache_dir) if cfg.cache_dir else logdir.parent / f"{logdir.name}-atomic"
 
 
+def snapshot_folder(logdir: str | Path, step: int) -> Path:
+    """Where a run's snapshot bundle of ``step`` is written (``snapshot_every``)."""
+    return Path(logdir) / "snapshots" / f"step-{step:09d}"
+
+
 def _refuse_other_runs(logdir: Path) -> None:
     """A fine-tuning run folder is not a pre-training one: refuse it before writing anything."""
     config = logdir / CONFIG_FILE
@@ -358,6 +363,10 @@ class _PretrainRun:
                 self.validate()
             if step % cfg.save_every == 0 or step == cfg.steps:
                 self.save(step)
+            if cfg.snapshot_every and step % cfg.snapshot_every == 0 and step < cfg.steps \
+                    and ctx.rank == 0:
+                self.write_weights(snapshot_folder(self.logdir, step),
+                                   f"a snapshot (every {cfg.snapshot_every} steps)")
             bar.update(1)
         bar.close()
 
@@ -372,6 +381,17 @@ class _PretrainRun:
             lambda: cfg.autocast(self.device))
         self.logger.log(self.step, self.last_validation)
 
+    def write_weights(self, out: Path, why: str) -> None:
+        """The model at the current step as a bundle in ``out`` (rank 0): its weights, the
+        record of the run (atomic config, steps, config, the step it was taken at and
+        ``why``, the last validation pass) and its model card."""
+        cfg, step = self.cfg, self.step
+        atomic = dataclasses.asdict(self.sampler.config)
+        taken = {"step": step, "why": why, "validation": self.last_validation}
+        save_pretrained(self.model, out, extra={"atomic": atomic, "steps": step,
+                                                "pretrain": cfg.to_dict(), "taken_at": taken},
+                        model_card=model_card(cfg, step, atomic, self.last_validation, why))
+
     def finish(self) -> Path:
         """The pre-trained weights in ``logdir/pretrained`` (with their model card and the loss
         plot), once every step is made; a run stopped by a signal keeps its step in a
@@ -385,12 +405,7 @@ class _PretrainRun:
             leave(ctx)
             return out
         if ctx.rank == 0:
-            atomic = dataclasses.asdict(self.sampler.config)
-            taken = {"step": step, "why": "the last step of the run (steps)",
-                     "validation": self.last_validation}
-            save_pretrained(self.model, out, extra={"atomic": atomic, "steps": step,
-                                                    "pretrain": cfg.to_dict(), "taken_at": taken},
-                            model_card=model_card(cfg, step, atomic, self.last_validation))
+            self.write_weights(out, "the last step of the run (steps)")
             plot_losses(self.logdir)
         self.logger.close()
         barrier(ctx)

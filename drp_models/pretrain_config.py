@@ -44,7 +44,8 @@ from drp_models.runtime.device import autocast
 # logs and saves, where it runs); any other difference from the stored run is an error.
 # Of the section ``performance``, every field but fused_adam.
 APPLIED_ON_RESUME = ("steps", "log_every", "save_every", "keep_checkpoints", "progress",
-                     "device", "validate_every", "validate_clips", "performance.amp",
+                     "device", "validate_every", "validate_clips", "snapshot_every",
+                     "performance.amp",
                      "performance.cpu_bf16", "performance.keep_freed_memory",
                      "performance.inplace_activations")
 SCHEDULES = ("sequential", "joint", "deconstruct")
@@ -116,6 +117,9 @@ class PretrainConfig:
             step; 0: never. A corpus without a split trains on every video, unvalidated.
         validate_clips: windows of each part of the split (train, held-out episodes, held-out
             sources) a validation pass computes both losses on.
+        snapshot_every: steps between snapshots of the weights, each a bundle of its own
+            (``<logdir>/snapshots/step-<N>``, loadable as the final weights are), so that what
+            a run gives can be measured against its steps; 0: none.
         seed: seeds the weights, the masking and the clip sampler.
         device: default: cuda if available, else cpu.
         decode_fraction: fraction of each clip's frames whose image term of L_dyn (Eq. 6) is
@@ -142,6 +146,7 @@ class PretrainConfig:
     keep_checkpoints: PositiveInt = 2
     validate_every: NonNegativeInt = 500
     validate_clips: PositiveInt = 32
+    snapshot_every: NonNegativeInt = 0
     seed: NonNegativeInt = 0
     device: Text | None = None
     decode_fraction: PositiveUnitFloat | None = None

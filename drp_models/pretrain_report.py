@@ -82,10 +82,12 @@ def validation_table(validation: dict[str, float]) -> str:
 
 
 def model_card(cfg: PretrainConfig, step: int, atomic: Any,
-               validation: dict[str, float] | None = None) -> str:
+               validation: dict[str, float] | None = None,
+               why: str = "the last step of the run") -> str:
     """The model_card.md of weights pre-trained by ``cfg`` for ``step`` steps; the model fields
     that differ from the preset (ablations, ``--set``) are listed, and the validation pass at
-    that step where the corpus had a held-out split."""
+    that step where the corpus had a held-out split; ``why`` says why the weights are those of
+    ``step``."""
     changed = config_differences(config_to_dict(get_preset(cfg.preset)),
                                  config_to_dict(cfg.model_config()))
     changes = "; ".join(d.replace(" != ", " -> ") for d in changed) or "none"
@@ -98,7 +100,7 @@ def model_card(cfg: PretrainConfig, step: int, atomic: Any,
         f"- data: {cfg.data}\n"
         f"- steps: {step} (schedule {cfg.schedule}), batch {cfg.batch_size} x T={cfg.seq_len}\n"
         f"- atomic actions: {atomic}\n"
-        f"- taken at step {step}: the last step of the run\n\n"
+        f"- taken at step {step}: {why}\n\n"
         + (f"## Validation at step {step} (held-out split of the corpus)\n\n"
            f"{validation_table(validation)}\n" if validation else "")
         + "Load with `drp_models.load_pretrained(<this folder>)`.\n"

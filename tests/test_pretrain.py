@@ -361,3 +361,20 @@ def test_validation_passes_see_the_same_windows_and_give_the_same_losses(corpus,
     first = validation_losses(*args)
     assert torch.equal(torch.random.get_rng_state(), before) and model.training
     assert validation_losses(*args) == first
+
+
+def test_snapshots_are_bundles_of_their_steps(corpus, tmp_path):
+    from drp_models.pretrain import snapshot_folder
+    from drp_models.pretrained import read_pretrained
+
+    run = tmp_path / "run"
+    pretrain(run_config(corpus[1], steps=6, snapshot_every=2), run)
+    assert sorted(p.name for p in (run / "snapshots").iterdir()) == [
+        snapshot_folder(run, s).name for s in (2, 4)]  # the last step is the final bundle
+    snap = snapshot_folder(run, 4)
+    assert read_pretrained(snap).extra["taken_at"]["step"] == 4
+    assert "taken at step 4: a snapshot (every 2 steps)" in (snap / "model_card.md").read_text()
+    final, at_four = load_pretrained(run / "pretrained"), load_pretrained(snap)
+    assert set(final.state_dict()) == set(at_four.state_dict())
+    assert any(not torch.equal(final.state_dict()[k], at_four.state_dict()[k])
+               for k in final.state_dict())
