@@ -285,6 +285,51 @@ def probe_verdict(results: dict[str, Any], model: str, margin: float = 0.05) -> 
             f"{len(wins)} of {envs} envs" + (f" ({', '.join(wins)})" if wins else ""))
 
 
+def snapshot_bundles(run: str | Path) -> dict[str, int]:
+    """``{bundle folder: pre-training step}`` of a ``drp pretrain`` run folder: every snapshot
+    (``--snapshot-every``) and the final weights, in step order."""
+    from drp_models import read_pretrained
+
+    run = Path(run)
+    folders = sorted((run / "snapshots").glob("step-*")) + [run / "pretrained"]
+    steps = {}
+    for folder in folders:
+        if (folder / "config.json").is_file():
+            extra = read_pretrained(folder).extra
+            steps[str(folder)] = int((extra.get("taken_at") or {}).get("step", extra["steps"]))
+    if not steps:
+        raise ValueError(f"{run} holds no pre-trained weights (snapshots/step-*/ or "
+                         "pretrained/): is it a drp pretrain run folder?")
+    return dict(sorted(steps.items(), key=lambda item: item[1]))
+
+
+def plot_probe_steps(results: dict[str, Any], steps: dict[str, int], out: Path) -> Path:
+    """The z_t probe's gap over random init (mean of the groups) against pre-training steps,
+    one line per env, from :func:`run_probes` results of the bundles in ``steps``."""
+    from drp_models.runtime.figures import pyplot
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for env_id, rows in results.items():
+        points = [(step, rows[label]["z"]["mean"] - rows[f"random {label}"]["z"]["mean"])
+                  for label, step in ((model_label(m), s) for m, s in steps.items())
+                  if label in rows]
+        ax.plot(*zip(*points, strict=True), marker="o", lw=1.2,
+                label=env_id.removeprefix("DRP/").removesuffix("-v0"))
+    ax.axhline(0.05, color="grey", ls="--", lw=1, label="target gap 0.05")
+    ax.axhline(0.0, color="black", lw=0.8)
+    ax.set_xlabel("pre-training step")
+    ax.set_ylabel("z_t R^2, bundle - random init")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path = out / "probe-steps.png"
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 # ----------------------------------------------------------------------- world-model transfer
 @dataclass(frozen=True)
 class RunSpec:
@@ -580,6 +625,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--models", default=",".join(DEFAULT_MODELS),
                    help="comma-separated bundles (shipped names or folders)")
     p.add_argument("--random-seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--run", default=None,
+                   help="a drp pretrain run folder: probe each of its snapshots and its final "
+                   "weights instead of --models, and plot the gap against pre-training steps")
     w = sub.add_parser("world-model", parents=[common], help="world-model transfer")
     w.add_argument("--runs", nargs="+", default=list(DEFAULT_RUNS),
                    help="run specs: [label=]variant[@weights][+field=value...]")
@@ -613,8 +661,17 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     if args.part == "probe":
         models = [m for m in args.models.split(",") if m]
+        if args.run is not None:
+            try:
+                steps = snapshot_bundles(args.run)
+            except ValueError as err:
+                print(f"transfer.py: error: {err}", file=sys.stderr)
+                return 2
+            models = list(steps)
         results = run_probes(envs, models, args.random_seeds, spec_kw, not args.quiet,
                              args.data_dir, out)
+        if args.run is not None:
+            print(f"gap against pre-training steps: {plot_probe_steps(results, steps, out)}")
         labels = [model_label(m) for m in models]
         verdicts = [probe_verdict(results, label) for label in labels]
         table = probe_table(results) + "\n\n" + "\n".join(f"- {v}" for v in verdicts)

@@ -206,3 +206,30 @@ def test_zero_shot_dynamics_scores_a_model_on_held_out_episodes(walker):
     x = held["pixels"].astype(np.float64) / 255.0 - 0.5
     energy = 0.5 * (x ** 2).sum(axis=(-3, -2, -1)).mean()
     assert 0.3 * energy < a["image_nll"] < 3 * energy and a["kl"] >= 0
+
+
+def test_the_snapshots_of_a_run_are_probed_in_step_order_and_plotted(tmp_path):
+    from benchmarks.transfer import plot_probe_steps, run_probes, snapshot_bundles
+    from drp_models import DRPModel
+    from drp_models.config import get_preset
+    from drp_models.pretrain import snapshot_folder
+    from drp_models.pretrained import save_pretrained
+
+    run = tmp_path / "run"
+    for step, folder in ((4, run / "pretrained"), (2, snapshot_folder(run, 2))):
+        torch.manual_seed(step)
+        save_pretrained(DRPModel(get_preset("small")), folder,
+                        extra={"steps": step, "taken_at": {"step": step}})
+    steps = snapshot_bundles(run)
+    assert list(steps.values()) == [2, 4] and list(steps)[1] == str(run / "pretrained")
+    with pytest.raises(ValueError, match="holds no pre-trained weights"):
+        snapshot_bundles(tmp_path / "empty")
+    spec_kw = {"episodes": 4, "fit_episodes": 3, "steps": 20, "seed": 0}
+    results = run_probes(["DRP/WalkerRun-v0"], list(steps), [0], spec_kw, progress=False,
+                         data_dir=tmp_path / "data")
+    assert set(results["DRP/WalkerRun-v0"]) == {*steps, *(f"random {m}" for m in steps)}
+    png = plot_probe_steps(results, steps, tmp_path / "out")
+    import cv2
+
+    image = cv2.imread(str(png))
+    assert image is not None and len(np.unique(image.reshape(-1, 3), axis=0)) > 10
