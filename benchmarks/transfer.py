@@ -44,13 +44,14 @@ line that made it.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
 import shlex
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -189,6 +190,12 @@ def _random_like(model_config: Any, seed: int) -> torch.nn.Module:
     return DRPModel(model_config)
 
 
+def config_digest(model_config: Any) -> str:
+    """A short digest of a model config: equal configs give equal random-init networks."""
+    text = json.dumps(asdict(model_config), sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
 def model_label(name: str) -> str:
     """A bundle's row label: a shipped name as is, a folder by its path."""
     return str(Path(name)) if Path(name).exists() else name
@@ -199,8 +206,9 @@ def run_probes(envs: list[str], models: list[str], random_seeds: list[int], spec
                out: Path | None = None) -> dict[str, Any]:
     """Probe scores {env: {model label: {feature: {group: R^2}}}} of every model on every env.
     Random-init rows are labelled ``random <bundle>`` and hold the mean over ``random_seeds``
-    with each seed's score under ``seeds``. With ``out``, each (env, bundle)'s rows are stored
-    under ``out/probe-runs/`` and read back by a later call with the same settings."""
+    with each seed's score under ``seeds``. With ``out``, each (env, bundle) row and each (env,
+    architecture) random-init row is stored under ``out/probe-runs/`` and read back by a later
+    call with the same settings."""
     from drp_models import load_pretrained, read_pretrained
     from drp_models.runtime.atomic_write import write_text
 
@@ -212,24 +220,31 @@ def run_probes(envs: list[str], models: list[str], random_seeds: list[int], spec
         results[env_id] = {}
         for name, info in bundles.items():
             label = model_label(name)
-            key = {"env": env_id, "bundle": str(info.folder), "data": spec_kw,
-                   "random_seeds": list(random_seeds), "version": 2}
-            slug = f"{env_id.removeprefix('DRP/')}-{label}".replace("/", "_")
-            path = None if out is None else out / "probe-runs" / f"{slug}.json"
-            if path is not None and path.is_file():
-                stored = json.loads(path.read_text())
-                if stored.get("key") == key:
-                    results[env_id].update(stored["rows"])
-                    continue
-            if data is None:
-                data = load(spec, data_dir, progress=progress)
-            rows = {label: [load_pretrained(info, device="cpu")]}
-            rows[f"random {label}"] = [_random_like(info.config, s) for s in random_seeds]
-            _, held = split(data, spec)
-            for row, nets in rows.items():
+            # The trained row is keyed by the bundle; the random-init rows by the architecture
+            # alone, so that the snapshots of one run (and a re-trained bundle) share them.
+            parts = {label: ({"bundle": str(info.folder)}, lambda info=info: [
+                         load_pretrained(info, device="cpu")]),
+                     f"random {label}": ({"config": config_digest(info.config),
+                                          "random_seeds": list(random_seeds)},
+                                         lambda info=info: [_random_like(info.config, s)
+                                                            for s in random_seeds])}
+            for row, (identity, build) in parts.items():
+                key = {"env": env_id, **identity, "data": spec_kw, "version": 3}
+                slug = (f"{env_id.removeprefix('DRP/')}-"
+                        f"{label if 'bundle' in identity else 'random-' + identity['config']}")
+                path = (None if out is None
+                        else out / "probe-runs" / f"{slug.replace('/', '_')}.json")
+                if path is not None and path.is_file():
+                    stored = json.loads(path.read_text())
+                    if stored.get("key") == key:
+                        results[env_id][row] = stored["row"]
+                        continue
+                if data is None:
+                    data = load(spec, data_dir, progress=progress)
+                _, held = split(data, spec)
                 scores = [{**{k: probe_scores(v, data, spec)
                               for k, v in latent_features(net, data).items()},
-                           "dynamics": zero_shot_dynamics(net, held)} for net in nets]
+                           "dynamics": zero_shot_dynamics(net, held)} for net in build()]
                 mean = {k: {g: float(np.mean([s[k][g] for s in scores])) for g in scores[0][k]}
                         for k in scores[0]}
                 entry: dict[str, Any] = {**mean}
@@ -240,9 +255,8 @@ def run_probes(envs: list[str], models: list[str], random_seeds: list[int], spec
                     z = mean["z"]
                     print(f"{env_id:32s} {row:34s} z: pos {z['positions']:+.3f} vel "
                           f"{z['velocities']:+.3f}", flush=True)
-            if path is not None:
-                write_text(path, json.dumps({"key": key, "rows": {
-                    r: results[env_id][r] for r in rows}}) + "\n")
+                if path is not None:
+                    write_text(path, json.dumps({"key": key, "row": entry}) + "\n")
     return results
 
 
@@ -481,7 +495,6 @@ def cached_world_model(out: Path, env_id: str, run: RunSpec, seed: int, spec: Da
                        data_dir: str | Path) -> dict[str, Any]:
     """:func:`train_world_model`, its result stored under ``out/runs/`` and read back by a
     later call with the same settings (an interrupted benchmark resumes run by run)."""
-    from dataclasses import asdict
 
     from drp_models.runtime.atomic_write import write_text
 

@@ -226,8 +226,15 @@ def test_the_snapshots_of_a_run_are_probed_in_step_order_and_plotted(tmp_path):
         snapshot_bundles(tmp_path / "empty")
     spec_kw = {"episodes": 4, "fit_episodes": 3, "steps": 20, "seed": 0}
     results = run_probes(["DRP/WalkerRun-v0"], list(steps), [0], spec_kw, progress=False,
-                         data_dir=tmp_path / "data")
+                         data_dir=tmp_path / "data", out=tmp_path / "out")
     assert set(results["DRP/WalkerRun-v0"]) == {*steps, *(f"random {m}" for m in steps)}
+    # one architecture: its random-init row is computed once and shared by both bundles
+    stored = sorted(f.name for f in (tmp_path / "out" / "probe-runs").iterdir())
+    assert len(stored) == 3 and sum(name.startswith("WalkerRun-v0-random-") for name in stored) == 1
+    rows = results["DRP/WalkerRun-v0"]
+    assert rows[f"random {list(steps)[0]}"] == rows[f"random {list(steps)[1]}"]
+    assert run_probes(["DRP/WalkerRun-v0"], list(steps), [0], spec_kw, progress=False,
+                      data_dir=tmp_path / "data", out=tmp_path / "out") == results
     png = plot_probe_steps(results, steps, tmp_path / "out")
     import cv2
 
