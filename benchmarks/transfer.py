@@ -216,32 +216,36 @@ def run_probes(envs: list[str], models: list[str], random_seeds: list[int], spec
     results: dict[str, Any] = {}
     for env_id in envs:
         spec = DataSpec(env_id, **spec_kw)
-        data = None
+        data = held = None
+        done: dict[str, dict[str, Any]] = {}  # this env's rows by key, shared between bundles
         results[env_id] = {}
         for name, info in bundles.items():
             label = model_label(name)
             # The trained row is keyed by the bundle; the random-init rows by the architecture
             # alone, so that the snapshots of one run (and a re-trained bundle) share them.
-            parts = {label: ({"bundle": str(info.folder)}, lambda info=info: [
-                         load_pretrained(info, device="cpu")]),
-                     f"random {label}": ({"config": config_digest(info.config),
-                                          "random_seeds": list(random_seeds)},
+            digest = config_digest(info.config)
+            parts = {label: ({"bundle": str(info.folder)}, label,
+                             lambda info=info: [load_pretrained(info, device="cpu")]),
+                     f"random {label}": ({"config": digest, "random_seeds": list(random_seeds)},
+                                         f"random-{digest}",
                                          lambda info=info: [_random_like(info.config, s)
                                                             for s in random_seeds])}
-            for row, (identity, build) in parts.items():
+            for row, (identity, name_part, build) in parts.items():
                 key = {"env": env_id, **identity, "data": spec_kw, "version": 3}
-                slug = (f"{env_id.removeprefix('DRP/')}-"
-                        f"{label if 'bundle' in identity else 'random-' + identity['config']}")
-                path = (None if out is None
-                        else out / "probe-runs" / f"{slug.replace('/', '_')}.json")
+                memo = json.dumps(key, sort_keys=True)
+                if memo in done:
+                    results[env_id][row] = done[memo]
+                    continue
+                slug = f"{env_id.removeprefix('DRP/')}-{name_part}".replace("/", "_")
+                path = None if out is None else out / "probe-runs" / f"{slug}.json"
                 if path is not None and path.is_file():
                     stored = json.loads(path.read_text())
                     if stored.get("key") == key:
-                        results[env_id][row] = stored["row"]
+                        results[env_id][row] = done[memo] = stored["row"]
                         continue
                 if data is None:
                     data = load(spec, data_dir, progress=progress)
-                _, held = split(data, spec)
+                    _, held = split(data, spec)
                 scores = [{**{k: probe_scores(v, data, spec)
                               for k, v in latent_features(net, data).items()},
                            "dynamics": zero_shot_dynamics(net, held)} for net in build()]
@@ -250,7 +254,7 @@ def run_probes(envs: list[str], models: list[str], random_seeds: list[int], spec
                 entry: dict[str, Any] = {**mean}
                 if len(scores) > 1:
                     entry["seeds"] = scores
-                results[env_id][row] = entry
+                results[env_id][row] = done[memo] = entry
                 if progress:
                     z = mean["z"]
                     print(f"{env_id:32s} {row:34s} z: pos {z['positions']:+.3f} vel "
@@ -495,7 +499,6 @@ def cached_world_model(out: Path, env_id: str, run: RunSpec, seed: int, spec: Da
                        data_dir: str | Path) -> dict[str, Any]:
     """:func:`train_world_model`, its result stored under ``out/runs/`` and read back by a
     later call with the same settings (an interrupted benchmark resumes run by run)."""
-
     from drp_models.runtime.atomic_write import write_text
 
     key = {"env": env_id, "run": asdict(run), "seed": seed, "data": asdict(spec),
